@@ -110,8 +110,10 @@ PERIOD_NS = 1_000_000_000 // RATE_HZ
 LATE_THRESHOLD_NS = 1_000_000
 #: The backends ``limpact controller --backend`` accepts.
 BACKENDS = ("sim", "daq")
-#: Where the simulated arm starts, rad (q1..q4): hanging, the elbow flexed 30 degrees.
-SIM_START_POSE_RAD = (0.0, 0.0, 0.0, 0.5236)
+#: Where the simulated arm starts, rad (q1..q4): resting in the support linkage at 10 degrees
+#: abduction and flexion, the elbow flexed 30 degrees (inside any fitted ROM, whose margins keep
+#: a hanging arm at q1 = 0 outside it).
+SIM_START_POSE_RAD = (0.1745, 0.1745, 0.0, 0.5236)
 #: ``gc.set_threshold`` while the loop runs (after ``gc.freeze()``; see docs/runtime.md).
 GC_THRESHOLD = (20_000, 50, 1000)
 #: Arm lengths of the controller's model until the server sends the patient's fit, m.

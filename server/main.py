@@ -88,6 +88,8 @@ def create_app(
         try:
             yield
         finally:
+            if svc.trials is not None:
+                svc.trials.shutdown()
             if svc.supervisor is not None:
                 svc.supervisor.stop()
             if svc.monitor is not None:

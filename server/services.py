@@ -1,9 +1,11 @@
 """The objects one server process shares between requests, and how they are built: the
-database (migrated), hashing, keys, the rate limit, the token cache, and the controller's
-station monitor and supervisor."""
+database (migrated, the built-in protocols stored, unfinished trials of a dead server closed),
+hashing, keys, the rate limit, the token cache, the controller's station monitor and
+supervisor, and the trial manager."""
 
 from __future__ import annotations
 
+import logging
 import shlex
 import sys
 import threading
@@ -14,9 +16,11 @@ from typing import Any
 
 from sqlalchemy import select
 
+from controller.link import LinkClient, LinkError
 from server.core.config import Settings
 from server.core.ratelimit import LoginRateLimiter
 from server.core.security import Passwords, TokenKeys
+from server.crud.protocols import seed_builtins
 from server.db.engine import Database
 from server.db.migrate import upgrade
 from server.db.models import ClinicalSession, SessionEvent, utcnow
@@ -24,8 +28,11 @@ from server.domain import audit
 from server.domain.audit import audit_key
 from server.station import StationMonitor
 from server.supervisor import ControllerSupervisor
+from server.trial_manager import TrialManager, recover
 
 __all__ = ["AppServices", "AuthCache", "build_services", "default_controller_command"]
+
+logger = logging.getLogger(__name__)
 
 
 class AuthCache:
@@ -73,6 +80,7 @@ class AppServices:
     limiter: LoginRateLimiter
     monitor: StationMonitor | None = None
     supervisor: ControllerSupervisor | None = None
+    trials: TrialManager | None = None
     auth_cache: AuthCache = field(default_factory=AuthCache)
     started_monotonic: float = field(default_factory=time.monotonic)
 
@@ -145,6 +153,25 @@ def _record_controller_event(services: AppServices, action: str, detail: dict[st
         session.commit()
 
 
+def _recover_trials(services: AppServices) -> None:
+    """Close the trials a server that died left running (see :func:`server.trial_manager.recover`).
+
+    If the controller outlived that server, its ring still holds what was played after the
+    recording stops, which tells how many samples were lost."""
+    client = None
+    try:
+        client = LinkClient.attach(services.settings.station)
+    except (LinkError, OSError):
+        client = None
+    try:
+        closed = recover(services, client=client)
+        if closed:
+            logger.warning("closed %d trial(s) left unfinished by a stopped server", len(closed))
+    finally:
+        if client is not None:
+            client.detach()
+
+
 def build_services(
     settings: Settings,
     *,
@@ -158,8 +185,13 @@ def build_services(
     if migrate:
         upgrade(db.engine)
     services = AppServices.build(settings, db)
+    with db.writer() as session:
+        if seed_builtins(session=session, key=services.audit_key):
+            session.commit()
+    _recover_trials(services)
     if monitor:
         services.monitor = StationMonitor(settings.station)
+        services.trials = TrialManager(services)
     if controller_command is not None:
         services.supervisor = ControllerSupervisor(
             list(controller_command),

@@ -4,6 +4,8 @@ input.
 Every 422 has FastAPI's shape, ``{"detail": [{"loc": [...], "msg": ..., "type": ...}]}``, with
 two additions: ``field`` (the dotted path, ``body.upper_arm_length_mm``) and, where the schema
 bounds the value, ``ctx`` with the bound (``{"ge": 30, "le": 200}``) and the rejected ``input``.
+A protocol's problems are all reported at once, each with ``input`` (the value as typed) and
+``ctx.allowed`` (the allowed range in the field's unit).
 """
 
 from __future__ import annotations
@@ -18,7 +20,13 @@ from fastapi.responses import JSONResponse, Response
 from sqlalchemy.exc import DataError, IntegrityError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.core.errors import ConflictError, InvalidError, NotFoundError, UnavailableError
+from server.core.errors import (
+    ConflictError,
+    InvalidError,
+    NotFoundError,
+    ProblemsError,
+    UnavailableError,
+)
 
 __all__ = ["install_error_handlers", "validation_detail"]
 
@@ -79,6 +87,19 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(InvalidError)
     async def _invalid(_: Request, exc: InvalidError) -> JSONResponse:
+        if isinstance(exc, ProblemsError):
+            items = [
+                {
+                    "loc": list(loc),
+                    "msg": msg,
+                    "type": exc.kind,
+                    "field": ".".join(map(str, loc)),
+                    "input": _plain(value),
+                    "ctx": {"allowed": allowed},
+                }
+                for loc, msg, value, allowed in exc.problems
+            ]
+            return JSONResponse(status_code=422, content={"detail": items})
         loc = list(exc.loc)
         item = {"loc": loc, "msg": exc.message, "type": exc.kind, "field": ".".join(map(str, loc))}
         return JSONResponse(status_code=422, content={"detail": [item]})

@@ -11,13 +11,27 @@ from server.api.routes import (
     fit,
     health,
     patients,
+    protocols,
     sessions,
     status,
+    trials,
     users,
 )
 
 __all__ = ["api_router"]
 
 api_router = APIRouter()
-for module in (health, auth, users, patients, sessions, fit, checklists, status, audit):
+for module in (
+    health,
+    auth,
+    users,
+    patients,
+    sessions,
+    fit,
+    checklists,
+    protocols,
+    trials,
+    status,
+    audit,
+):
     api_router.include_router(module.router)

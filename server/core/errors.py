@@ -9,7 +9,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-__all__ = ["ConflictError", "InvalidError", "NotFoundError", "ServerError", "UnavailableError"]
+__all__ = [
+    "ConflictError",
+    "InvalidError",
+    "NotFoundError",
+    "ProblemsError",
+    "ServerError",
+    "UnavailableError",
+]
 
 
 class ServerError(Exception):
@@ -39,3 +46,18 @@ class InvalidError(ServerError):
         super().__init__(message)
         self.loc = tuple(loc)
         self.kind = kind
+
+
+class ProblemsError(InvalidError):
+    """Several values that break the rules at once (a protocol): every one is reported.
+
+    ``problems`` are ``(loc, message, value, allowed)`` tuples; the first one is ``loc``.
+    """
+
+    def __init__(
+        self, problems: Sequence[tuple[Sequence[str | int], str, object, str]], kind: str
+    ) -> None:
+        first = problems[0]
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        super().__init__(first[0], f"{first[1]}{more}", kind)
+        self.problems = [(tuple(loc), msg, value, allowed) for loc, msg, value, allowed in problems]

@@ -7,7 +7,9 @@ Alembic migrations in ``migrations/`` (a test compares these models with the mig
 Tables: ``users``, ``auth_sessions`` (browser sessions and bearer tokens, stored as keyed
 hashes), ``audit_log`` + ``audit_head`` (the hash-chained, append-only audit trail; database
 triggers refuse UPDATE and DELETE of ``audit_log``), ``patients``, ``clinical_sessions``,
-``fits``, ``checklists`` + ``checklist_steps``, ``session_events``.
+``fits``, ``checklists`` + ``checklist_steps``, ``session_events``, ``protocols`` (named,
+versioned perturbation protocols; a version that has been run is locked) and ``trials`` (one run
+of a protocol version in a session, with its outcome and its recording's metadata).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any, ClassVar
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     Date,
     DateTime,
@@ -42,7 +45,9 @@ __all__ = [
     "ClinicalSession",
     "Fit",
     "Patient",
+    "Protocol",
     "SessionEvent",
+    "Trial",
     "UTCDateTime",
     "User",
     "new_id",
@@ -261,3 +266,68 @@ class SessionEvent(Base):
     kind: Mapped[str] = mapped_column(String(40))
     user_id: Mapped[str | None] = mapped_column(String(36))
     detail: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+
+
+class Protocol(Base):
+    """One version of a perturbation protocol; ``body`` is its wire form (API units).
+
+    A version that has been run (``locked``) never changes; editing it makes version + 1.
+    """
+
+    __tablename__ = "protocols"
+    __table_args__ = (UniqueConstraint("name", "version"),)
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    name: Mapped[str] = mapped_column(String(100), index=True)
+    version: Mapped[int] = mapped_column(Integer)
+    description: Mapped[str] = mapped_column(Text, default="")
+    kind: Mapped[str] = mapped_column(String(8))  # torque | position
+    body: Mapped[dict[str, Any]] = mapped_column(JSON)
+    duration_s: Mapped[float] = mapped_column(Float)
+    builtin: Mapped[bool] = mapped_column(Boolean, default=False)
+    locked: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    created_by: Mapped[str | None] = mapped_column(ForeignKey("users.id", ondelete="RESTRICT"))
+
+
+class Trial(Base):
+    """One run of a protocol version in a session, its outcome and its recording.
+
+    ``status``: starting, running, completed, aborted, tripped, failed or interrupted (the
+    server stopped while it ran; found and closed at the next start). ``recording_path`` is
+    relative to the data directory; ``lost_samples`` counts samples the controller played that
+    are not in the recording (0 in a normal run; None where it could not be determined).
+    """
+
+    __tablename__ = "trials"
+    __table_args__ = (UniqueConstraint("session_id", "run"),)
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("clinical_sessions.id", ondelete="CASCADE"), index=True
+    )
+    protocol_id: Mapped[str] = mapped_column(ForeignKey("protocols.id", ondelete="RESTRICT"))
+    run: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(12), index=True)
+    reason: Mapped[str] = mapped_column(Text, default="")
+    faults: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    trip: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    started_by: Mapped[str] = mapped_column(ForeignKey("users.id", ondelete="RESTRICT"))
+    started_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    ended_at: Mapped[dt.datetime | None]
+    seed: Mapped[int] = mapped_column(Integer, default=0)
+    mode: Mapped[str] = mapped_column(String(12))
+    limits: Mapped[dict[str, Any]] = mapped_column(JSON)
+    events: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    n_samples: Mapped[int] = mapped_column(Integer)
+    samples_played: Mapped[int | None] = mapped_column(Integer)
+    program_id: Mapped[int | None] = mapped_column(Integer)
+    started_tick: Mapped[int | None] = mapped_column(BigInteger)
+    ended_tick: Mapped[int | None] = mapped_column(BigInteger)
+    recording_path: Mapped[str] = mapped_column(String(255))
+    recording_format: Mapped[str] = mapped_column(String(40), default="arrow-ipc-stream+zstd")
+    samples_recorded: Mapped[int | None] = mapped_column(Integer)
+    lost_samples: Mapped[int | None] = mapped_column(Integer)
+    recording_complete: Mapped[bool] = mapped_column(Boolean, default=False)
+    recording_sha256: Mapped[str | None] = mapped_column(String(64))
+    recording_bytes: Mapped[int | None] = mapped_column(BigInteger)

@@ -115,6 +115,8 @@ def test_cli_verify_exits_1_and_names_the_row(
     from server.main import build_services
 
     services = build_services(settings, monitor=False)
+    with services.db.reader() as s:  # the built-in protocols are audited at the first start
+        base = int(s.execute(text("SELECT last_seq FROM audit_head")).scalar_one())
     with services.db.writer() as s:
         for i in range(3):
             audit.append(
@@ -122,12 +124,12 @@ def test_cli_verify_exits_1_and_names_the_row(
             )
         s.commit()
     assert cli_main(["audit", "verify", "--data-dir", str(data)]) == 0
-    assert "audit trail ok: 3 rows" in capsys.readouterr().out
-    _tamper(services.db, "UPDATE audit_log SET reason = 'edited' WHERE seq = 2")
+    assert f"audit trail ok: {base + 3} rows" in capsys.readouterr().out
+    _tamper(services.db, f"UPDATE audit_log SET reason = 'edited' WHERE seq = {base + 2}")
     services.db.close()
     assert cli_main(["audit", "verify", "--data-dir", str(data)]) == 1
     out = capsys.readouterr().out
-    assert "audit changed: row seq 2" in out and "BROKEN" in out
+    assert f"audit changed: row seq {base + 2}" in out and "BROKEN" in out
 
 
 def test_changes_through_the_api_are_audited_with_before_and_after(api: Api) -> None:

@@ -15,6 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from controller.library import builtin_protocols
 from server.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -49,11 +50,13 @@ def test_user_add_and_passwd_read_the_password_from_stdin_or_a_file(
     assert main(["user", "add", "carl", "--role", "viewer", "--password-file", str(pw)]) == 2
     assert "already exists" in capsys.readouterr().err
     assert main(["audit", "verify"]) == 0
-    assert "audit trail ok: 3 rows" in capsys.readouterr().out
+    seeded = len(builtin_protocols())  # the built-in protocols are audited at the first start
+    assert f"audit trail ok: {seeded + 3} rows" in capsys.readouterr().out
     from controller.cli import main as limpact  # `limpact user|audit ...` forwards here
 
     assert limpact(["audit", "verify"]) == 0
-    assert "audit trail ok: 3 rows" in capsys.readouterr().out
+    seeded = len(builtin_protocols())  # the built-in protocols are audited at the first start
+    assert f"audit trail ok: {seeded + 3} rows" in capsys.readouterr().out
 
 
 def test_bad_arguments_give_one_line_and_exit_2(

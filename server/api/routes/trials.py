@@ -1,0 +1,182 @@
+"""Trials: operators start and abort them; viewers follow progress and read outcomes;
+clinicians download a session's export (BIDS-Motion bundle)."""
+
+from __future__ import annotations
+
+import tempfile
+import uuid
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import APIRouter, BackgroundTasks, Query
+from fastapi.responses import FileResponse
+from sqlalchemy import func, select
+
+from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
+from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.core.errors import ConflictError, NotFoundError
+from server.crud import sessions as sessions_crud
+from server.db.models import Protocol, Trial
+from server.exports import export_session_bundle
+from server.schemas.trial import (
+    ExportRequest,
+    TrialAbort,
+    TrialCreate,
+    TrialProgress,
+    TrialPublic,
+    TrialsPublic,
+)
+from server.services import AppServices
+from server.trial_manager import TrialManager, recorded_progress, trial_public
+
+__all__ = ["router"]
+
+router = APIRouter(tags=["trials"], responses=responses(AUTH, UNAVAILABLE))
+
+
+def _manager(services: AppServices) -> TrialManager:
+    if services.trials is None:
+        raise ConflictError(
+            "this server runs no trials: it was started without the station monitor, so no "
+            "controller is connected"
+        )
+    return services.trials
+
+
+def _public(session: SessionDep, t: Trial) -> TrialPublic:
+    p = session.get(Protocol, t.protocol_id)
+    assert p is not None
+    return trial_public(t, p)
+
+
+def _trial(session: SessionDep, trial_id: uuid.UUID) -> Trial:
+    t = session.get(Trial, str(trial_id))
+    if t is None:
+        raise NotFoundError(f"trial {trial_id} not found")
+    return t
+
+
+@router.post(
+    "/sessions/{session_id}/trials",
+    response_model=TrialPublic,
+    status_code=201,
+    responses=responses(
+        NOT_FOUND,
+        CONFLICT,
+        {422: {"description": "The protocol breaks the patient's limits (every problem)"}},
+    ),
+    summary="Start a trial of a protocol version (interlocks: fit, don checklist, controller)",
+)
+def start_trial(
+    session_id: uuid.UUID, body: TrialCreate, user: OperatorUser, services: ServicesDep
+) -> TrialPublic:
+    with services.db.reader() as s:  # 404 before anything else
+        sessions_crud.get_session(session=s, session_id=str(session_id))
+    manager = _manager(services)
+    t = manager.start(session_id=str(session_id), protocol_id=str(body.protocol_id), actor=user)
+    with services.db.reader() as s:
+        row = s.get(Trial, t.id)
+        assert row is not None
+        return _public(s, row)
+
+
+@router.get(
+    "/sessions/{session_id}/trials",
+    response_model=TrialsPublic,
+    responses=NOT_FOUND,
+    summary="A session's trials, oldest first",
+)
+def list_trials(
+    session_id: uuid.UUID,
+    session: SessionDep,
+    _: ViewerUser,
+    skip: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
+    limit: Annotated[int, Query(ge=1, le=200)] = 100,
+) -> TrialsPublic:
+    clinical = sessions_crud.get_session(session=session, session_id=str(session_id))
+    cond = Trial.session_id == clinical.id
+    count = session.execute(select(func.count()).select_from(Trial).where(cond)).scalar_one()
+    rows = session.execute(
+        select(Trial).where(cond).order_by(Trial.run).offset(skip).limit(limit)
+    ).scalars()
+    return TrialsPublic(data=[_public(session, t) for t in rows], count=int(count))
+
+
+@router.get(
+    "/trials/{trial_id}", response_model=TrialPublic, responses=NOT_FOUND, summary="One trial"
+)
+def get_trial(trial_id: uuid.UUID, session: SessionDep, _: ViewerUser) -> TrialPublic:
+    return _public(session, _trial(session, trial_id))
+
+
+@router.get(
+    "/trials/{trial_id}/progress",
+    response_model=TrialProgress,
+    responses=NOT_FOUND,
+    summary="Percent done, time left, the current block",
+)
+def trial_progress(
+    trial_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
+) -> TrialProgress:
+    if services.trials is None:
+        return recorded_progress(_trial(session, trial_id), None)
+    return services.trials.progress(session=session, trial_id=str(trial_id))
+
+
+@router.post(
+    "/trials/{trial_id}/abort",
+    response_model=TrialProgress,
+    responses=responses(NOT_FOUND, CONFLICT),
+    summary="Stop a running trial (the arm is held where it is; no fault is latched)",
+)
+def abort_trial(
+    trial_id: uuid.UUID, body: TrialAbort, user: OperatorUser, services: ServicesDep
+) -> TrialProgress:
+    manager = _manager(services)
+    with services.db.reader() as s:
+        _trial(s, trial_id)
+    manager.abort(trial_id=str(trial_id), actor=user, reason=body.reason)
+    manager.wait_idle(5.0)
+    with services.db.reader() as s:
+        return manager.progress(session=s, trial_id=str(trial_id))
+
+
+@router.post(
+    "/sessions/{session_id}/export",
+    response_class=FileResponse,
+    responses=responses(
+        NOT_FOUND,
+        CONFLICT,
+        {200: {"content": {"application/zip": {}}, "description": "the bundle (zip)"}},
+    ),
+    summary="Download the session as a BIDS-Motion bundle with Parquet and a SHA-256 manifest",
+)
+def export_session(
+    session_id: uuid.UUID,
+    body: ExportRequest,
+    user: ClinicianUser,
+    services: ServicesDep,
+    background: BackgroundTasks,
+) -> FileResponse:
+    tmp = Path(tempfile.mkdtemp(prefix="limpact-export-", dir=services.settings.data_dir))
+    try:
+        summary = export_session_bundle(
+            services, session_id=str(session_id), out_dir=tmp, actor=user, csv=body.csv
+        )
+    except BaseException:
+        _remove(tmp)
+        raise
+    background.add_task(_remove, tmp)
+    path = Path(summary["path"])
+    return FileResponse(
+        path,
+        media_type="application/zip",
+        filename=path.name,
+        headers={"X-Bundle-SHA256": summary["sha256"]},
+    )
+
+
+def _remove(directory: Path) -> None:
+    import shutil
+
+    shutil.rmtree(directory, ignore_errors=True)

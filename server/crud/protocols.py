@@ -1,0 +1,259 @@
+"""Protocols: create, list, read, edit (in place, or as a new version once run), validate.
+
+A version that has been run (``locked``) is immutable: an edit of it stores version + 1 under
+the same name and leaves the run version as it was. Built-in protocols
+(:mod:`controller.library`) are stored at first start as version 1 of their names, marked
+``builtin``; they are locked from the start (edit them to make your own version).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from server.core.errors import InvalidError, NotFoundError, ProblemsError
+from server.db.models import Protocol, User, utcnow
+from server.domain import audit
+from server.domain.protocols import Checked, WireProblem, check, to_body
+from server.schemas.protocol import ProtocolBody, ProtocolPublic
+
+__all__ = [
+    "ProtocolInvalidError",
+    "create_protocol",
+    "get_protocol",
+    "list_protocols",
+    "lock",
+    "protocol_public",
+    "seed_builtins",
+    "update_protocol",
+]
+
+
+class ProtocolInvalidError(ProblemsError):
+    """A protocol with problems; the API answers 422 with every problem."""
+
+    def __init__(self, problems: list[WireProblem], prefix: tuple[str, ...] = ("body",)) -> None:
+        super().__init__(
+            [((*prefix, *_loc(p.field)), p.message, p.value, p.allowed) for p in problems],
+            "protocol_invalid",
+        )
+        self.wire_problems = problems
+
+
+def _loc(field: str) -> list[str | int]:
+    return [int(x) if x.isdigit() else x for x in field.split(".")]
+
+
+def protocol_public(p: Protocol) -> ProtocolPublic:
+    """The API view of a stored protocol version."""
+    return ProtocolPublic(
+        id=p.id,
+        name=p.name,
+        version=p.version,
+        description=p.description,
+        kind=p.kind,  # type: ignore[arg-type]
+        duration_s=p.duration_s,
+        builtin=p.builtin,
+        locked=p.locked,
+        created_at=p.created_at,
+        created_by=p.created_by,
+        body=ProtocolBody.model_validate(p.body),
+    )
+
+
+def _checked(body: ProtocolBody) -> Checked:
+    c = check(body)
+    if not c.valid:
+        raise ProtocolInvalidError(c.problems)
+    return c
+
+
+def _duration(c: Checked) -> float:
+    from controller.protocol import compile_protocol
+
+    assert c.protocol is not None
+    return compile_protocol(c.protocol).duration_s
+
+
+def get_protocol(*, session: Session, protocol_id: str) -> Protocol:
+    """The protocol version with ``protocol_id``; :class:`NotFoundError` otherwise."""
+    p = session.get(Protocol, protocol_id)
+    if p is None:
+        raise NotFoundError(f"protocol {protocol_id} not found")
+    return p
+
+
+def list_protocols(
+    *, session: Session, name: str | None, latest_only: bool, skip: int, limit: int
+) -> tuple[list[Protocol], int]:
+    """Protocol versions by name then version (newest first); ``latest_only``: one per name."""
+    q = select(Protocol)
+    if name is not None:
+        q = q.where(Protocol.name == name)
+    if latest_only:
+        newest = (
+            select(Protocol.name, func.max(Protocol.version).label("v"))
+            .group_by(Protocol.name)
+            .subquery()
+        )
+        q = q.join(newest, (Protocol.name == newest.c.name) & (Protocol.version == newest.c.v))
+    count = session.execute(select(func.count()).select_from(q.subquery())).scalar_one()
+    rows = session.execute(
+        q.order_by(Protocol.name, Protocol.version.desc()).offset(skip).limit(limit)
+    ).scalars()
+    return list(rows), int(count)
+
+
+def _next_version(session: Session, name: str) -> int:
+    v = session.execute(select(func.max(Protocol.version)).where(Protocol.name == name)).scalar()
+    return int(v or 0) + 1
+
+
+def _snapshot(p: Protocol) -> dict[str, Any]:
+    return {
+        "id": p.id,
+        "name": p.name,
+        "version": p.version,
+        "kind": p.kind,
+        "locked": p.locked,
+        "body": p.body,
+    }
+
+
+def create_protocol(
+    *, session: Session, key: bytes, actor: User, body: ProtocolBody, builtin: bool = False
+) -> Protocol:
+    """Store a new protocol (version 1, or the next version of an existing name)."""
+    c = _checked(body)
+    p = Protocol(
+        name=body.name,
+        version=_next_version(session, body.name),
+        description=body.description,
+        kind=c.kind or "torque",
+        body=body.model_dump(mode="json"),
+        duration_s=_duration(c),
+        builtin=builtin,
+        locked=builtin,
+        created_at=utcnow(),
+        created_by=actor.id if actor else None,
+    )
+    session.add(p)
+    session.flush()
+    audit.append(
+        session=session,
+        key=key,
+        user=actor,
+        action="protocol.create",
+        target_type="protocol",
+        target_id=p.id,
+        after=_snapshot(p),
+    )
+    return p
+
+
+def update_protocol(
+    *, session: Session, key: bytes, actor: User, protocol: Protocol, body: ProtocolBody
+) -> tuple[Protocol, bool]:
+    """Edit a protocol version: in place if it has not been run, else as a new version.
+
+    Returns the stored version and whether it is a new one. The name may not change (a new
+    name is a new protocol).
+    """
+    if body.name != protocol.name:
+        raise InvalidError(
+            ("body", "name"),
+            f"name {body.name!r} differs from the protocol's {protocol.name!r}; allowed: the "
+            "same name (create a new protocol for a new name)",
+        )
+    c = _checked(body)
+    if protocol.locked:
+        new = Protocol(
+            name=protocol.name,
+            version=_next_version(session, protocol.name),
+            description=body.description,
+            kind=c.kind or "torque",
+            body=body.model_dump(mode="json"),
+            duration_s=_duration(c),
+            builtin=False,
+            locked=False,
+            created_at=utcnow(),
+            created_by=actor.id,
+        )
+        session.add(new)
+        session.flush()
+        audit.append(
+            session=session,
+            key=key,
+            user=actor,
+            action="protocol.new_version",
+            target_type="protocol",
+            target_id=new.id,
+            before=_snapshot(protocol),
+            after=_snapshot(new),
+        )
+        return new, True
+    before = _snapshot(protocol)
+    protocol.description = body.description
+    protocol.kind = c.kind or "torque"
+    protocol.body = body.model_dump(mode="json")
+    protocol.duration_s = _duration(c)
+    session.flush()
+    audit.append(
+        session=session,
+        key=key,
+        user=actor,
+        action="protocol.update",
+        target_type="protocol",
+        target_id=protocol.id,
+        before=before,
+        after=_snapshot(protocol),
+    )
+    return protocol, False
+
+
+def lock(protocol: Protocol) -> None:
+    """Mark a version as run: from now on it never changes."""
+    protocol.locked = True
+
+
+def seed_builtins(*, session: Session, key: bytes) -> int:
+    """Store the built-in protocols that are not stored yet; return how many were added."""
+    from controller.library import builtin_protocols
+
+    added = 0
+    for protocol in builtin_protocols().values():
+        body = to_body(protocol)
+        exists = session.execute(
+            select(Protocol.id).where(Protocol.name == body["name"], Protocol.builtin.is_(True))
+        ).first()
+        if exists:
+            continue
+        pb = ProtocolBody.model_validate(body)
+        c = _checked(pb)
+        p = Protocol(
+            name=pb.name,
+            version=_next_version(session, pb.name),
+            description=pb.description,
+            kind=c.kind or "torque",
+            body=pb.model_dump(mode="json"),
+            duration_s=_duration(c),
+            builtin=True,
+            locked=True,
+            created_at=utcnow(),
+            created_by=None,
+        )
+        session.add(p)
+        session.flush()
+        audit.append(
+            session=session,
+            key=key,
+            user=None,
+            action="protocol.builtin",
+            target_type="protocol",
+            target_id=p.id,
+            after=_snapshot(p),
+        )
+        added += 1
+    return added

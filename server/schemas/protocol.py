@@ -1,0 +1,229 @@
+"""Perturbation protocols on the wire: blocks in the units people type (deg, deg/s, N m, s, Hz).
+
+The controller works in SI (:mod:`controller.protocol`); :mod:`server.domain.protocols`
+converts. Field bounds here are only wide sanity bounds (a JSON type, no absurd sizes): the
+device's and the patient's limits are checked by the protocol validation, which reports every
+problem at once with its field path, value and allowed range (422).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import uuid
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+from server.schemas.common import NO_CONTROL_CHARS, Text
+
+__all__ = [
+    "BlockIn",
+    "DryRunJoint",
+    "DryRunPublic",
+    "DryRunRequest",
+    "ProtocolBody",
+    "ProtocolProblem",
+    "ProtocolPublic",
+    "ProtocolsPublic",
+    "ValidationPublic",
+]
+
+BlockKind = Literal[
+    "torque_prbs",
+    "torque_multisine",
+    "ramp_and_hold",
+    "cycloid",
+    "zero_impedance",
+    "hold",
+    "rest",
+]
+ProtocolName = Annotated[
+    str, StringConstraints(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9 _.()-]*$")
+]
+Label = Annotated[str, StringConstraints(max_length=100, pattern=NO_CONTROL_CHARS)]
+JointRef = int | Annotated[str, StringConstraints(max_length=8)]
+_BIG = 1e6  # sanity bound of numeric fields; the real limits come from the validation
+
+
+class BlockIn(BaseModel):
+    """One block. Which fields matter depends on ``kind`` (see docs/protocols.md):
+
+    * torque_prbs: joints, amplitude_nm (the +/- level), prbs_bits, bit_period_s, periods;
+    * torque_multisine: joints, amplitude_nm (peak), f_min_hz, f_max_hz, period_s, phase,
+      periods;
+    * ramp_and_hold: joints, amplitude_deg (from the start pose), velocity_deg_s, hold_s,
+      return_to_start;
+    * cycloid: joints, amplitude_deg, period_s (the ramp's), hold_s, return_to_start;
+    * zero_impedance (torque protocols), hold (position protocols), rest: duration_s;
+    * every block: repetitions, fade_in_s / fade_out_s (torque signals), rest_after_s, label.
+    """
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "kind": "torque_prbs",
+                    "joints": ["q4"],
+                    "amplitude_nm": 4.0,
+                    "prbs_bits": 10,
+                    "bit_period_s": 0.005,
+                    "periods": 2,
+                    "fade_in_s": 0.5,
+                    "fade_out_s": 0.5,
+                    "rest_after_s": 2.0,
+                }
+            ]
+        },
+    )
+
+    kind: BlockKind
+    joints: list[JointRef] = Field(
+        default_factory=list, max_length=8, description="q1-q4 (or 1-4); not for rest/hold"
+    )
+    amplitude_nm: float | None = Field(
+        default=None, ge=-_BIG, le=_BIG, description="torque blocks: amplitude, N m"
+    )
+    amplitude_deg: float | None = Field(
+        default=None, ge=-_BIG, le=_BIG, description="position blocks: excursion from the start"
+    )
+    velocity_deg_s: float | None = Field(
+        default=None, ge=-_BIG, le=_BIG, description="ramp_and_hold: ramp velocity, deg/s"
+    )
+    duration_s: float = Field(default=0.0, ge=-_BIG, le=_BIG)
+    prbs_bits: int = Field(default=10, ge=-1000, le=1000)
+    bit_period_s: float = Field(default=0.001, ge=-_BIG, le=_BIG)
+    periods: int = Field(default=1, ge=-100_000, le=100_000)
+    f_min_hz: float = Field(default=0.2, ge=-_BIG, le=_BIG)
+    f_max_hz: float = Field(default=20.0, ge=-_BIG, le=_BIG)
+    period_s: float = Field(default=1.0, ge=-_BIG, le=_BIG)
+    phase: Literal["schroeder", "random"] = "schroeder"
+    hold_s: float = Field(default=1.0, ge=-_BIG, le=_BIG)
+    return_to_start: bool = True
+    repetitions: int = Field(default=1, ge=-100_000, le=100_000)
+    fade_in_s: float = Field(default=0.0, ge=-_BIG, le=_BIG)
+    fade_out_s: float = Field(default=0.0, ge=-_BIG, le=_BIG)
+    rest_after_s: float = Field(default=0.0, ge=-_BIG, le=_BIG)
+    label: Label = ""
+
+
+_EXAMPLE_BODY: dict[str, Any] = {
+    "name": "elbow PRBS 4 Nm",
+    "description": "torque PRBS on the elbow for joint impedance",
+    "blocks": [
+        {
+            "kind": "torque_prbs",
+            "joints": ["q4"],
+            "amplitude_nm": 4.0,
+            "prbs_bits": 10,
+            "bit_period_s": 0.005,
+            "periods": 2,
+            "fade_in_s": 0.5,
+            "fade_out_s": 0.5,
+            "rest_after_s": 2.0,
+            "repetitions": 2,
+        }
+    ],
+    "randomize_order": False,
+    "seed": 7,
+}
+
+
+class ProtocolBody(BaseModel):
+    """A protocol as written: a name, blocks, the start pose (position protocols), the order."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_EXAMPLE_BODY]})
+
+    name: ProtocolName
+    description: Text = ""
+    blocks: list[BlockIn] = Field(min_length=1, max_length=200)
+    start_pose_deg: list[float] = Field(
+        default=[20.0, 20.0, 0.0, 80.0],
+        min_length=4,
+        max_length=4,
+        description="q1-q4 at the start of a position protocol, deg",
+    )
+    randomize_order: bool = False
+    seed: int = Field(default=0, ge=-(2**31), le=2**31 - 1)
+
+
+class ProtocolPublic(BaseModel):
+    """One stored protocol version."""
+
+    id: str
+    name: str
+    version: int
+    description: str
+    kind: Literal["torque", "position"]
+    duration_s: float
+    builtin: bool
+    locked: bool = Field(description="it has been run: it never changes; edits make a new version")
+    created_at: dt.datetime
+    created_by: str | None
+    body: ProtocolBody
+
+
+class ProtocolsPublic(BaseModel):
+    """A page of protocols."""
+
+    data: list[ProtocolPublic]
+    count: int
+
+
+class ProtocolProblem(BaseModel):
+    """One problem: the field path, the given value, what is allowed."""
+
+    field: str
+    value: Any
+    allowed: str
+    message: str
+
+
+class ValidationPublic(BaseModel):
+    """The outcome of validating a protocol against the device and (optionally) a patient."""
+
+    valid: bool
+    against: str = Field(description="'device' or 'session <id>' (the patient's fitted limits)")
+    duration_s: float | None
+    kind: Literal["torque", "position"] | None
+    problems: list[ProtocolProblem]
+
+
+class DryRunRequest(BaseModel):
+    """Which session's patient (arm model, fit, limits) to dry-run a protocol with."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"session_id": "3f2b8c1e-8d7a-4a55-9a39-0d5c7e1b2a44"}]},
+    )
+
+    session_id: uuid.UUID
+    seed: int = Field(default=0, ge=0, le=2**31 - 1, description="sensor-noise seed")
+
+
+class DryRunJoint(BaseModel):
+    """What one joint is predicted to do (deg where a person reads angles)."""
+
+    joint: str
+    peak_torque_nm: float
+    torque_limit_nm: float
+    peak_velocity_deg_s: float
+    peak_power_w: float
+    min_angle_deg: float
+    max_angle_deg: float
+    rom_use_pct: float
+    closest_to_limit_deg: float
+
+
+class DryRunPublic(BaseModel):
+    """The predicted outcome of a protocol on the patient's arm, and any predicted trip."""
+
+    completed: bool
+    would_trip: bool
+    trip: dict[str, Any] | None
+    duration_s: float
+    simulated_s: float
+    wall_time_s: float
+    power_limit_w: float
+    warnings: list[str]
+    joints: list[DryRunJoint]

@@ -1,0 +1,117 @@
+"""Trials on the wire: start one, follow its progress, abort it, read its outcome."""
+
+from __future__ import annotations
+
+import datetime as dt
+import uuid
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from server.schemas.common import Reason
+
+__all__ = [
+    "TRIAL_STATUSES",
+    "ExportRequest",
+    "TrialAbort",
+    "TrialCreate",
+    "TrialProgress",
+    "TrialPublic",
+    "TrialsPublic",
+]
+
+TrialStatus = Literal[
+    "starting", "running", "completed", "aborted", "tripped", "failed", "interrupted"
+]
+TRIAL_STATUSES: tuple[str, ...] = (
+    "starting",
+    "running",
+    "completed",
+    "aborted",
+    "tripped",
+    "failed",
+    "interrupted",
+)
+
+
+class TrialCreate(BaseModel):
+    """Which protocol version to run in the session."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"protocol_id": "9b1d3c52-6f0e-4a8a-b7d4-2c9e5f1a7b30"}]},
+    )
+
+    protocol_id: uuid.UUID
+
+
+class TrialAbort(BaseModel):
+    """Why the operator stops the trial (stored with it)."""
+
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra={"examples": [{"reason": "patient asked to stop"}]}
+    )
+
+    reason: Reason = "stopped by the operator"
+
+
+class ExportRequest(BaseModel):
+    """Options of a session export."""
+
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra={"examples": [{"csv": False}, {"csv": True}]}
+    )
+
+    csv: bool = Field(default=False, description="add a CSV of the full-rate data per trial")
+
+
+class TrialProgress(BaseModel):
+    """Where a trial is."""
+
+    trial_id: str
+    status: TrialStatus
+    percent: float
+    samples_played: int
+    n_samples: int
+    time_left_s: float
+    current_block: str | None
+    safety_state: str
+    reason: str
+
+
+class TrialPublic(BaseModel):
+    """A trial, its outcome and its recording."""
+
+    id: str
+    session_id: str
+    protocol_id: str
+    protocol_name: str
+    protocol_version: int
+    run: int
+    status: TrialStatus
+    reason: str
+    faults: list[str]
+    trip: dict[str, Any] | None
+    started_by: str
+    started_at: dt.datetime
+    ended_at: dt.datetime | None
+    mode: str
+    seed: int
+    n_samples: int
+    duration_s: float
+    samples_played: int | None
+    samples_recorded: int | None
+    lost_samples: int | None = Field(
+        description="samples played but not recorded: 0 in a normal run; None if unknown"
+    )
+    recording_complete: bool
+    recording_sha256: str | None
+    recording_bytes: int | None
+    events: list[dict[str, Any]]
+
+
+class TrialsPublic(BaseModel):
+    """A session's trials, oldest first."""
+
+    data: list[TrialPublic]
+    count: int
