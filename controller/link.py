@@ -84,7 +84,9 @@ __all__ = [
     "ProgramUnavailableError",
     "StationBusyError",
     "check_station",
+    "pid_alive",
     "segment_path",
+    "station_holder_pid",
 ]
 
 logger = logging.getLogger(__name__)
@@ -538,6 +540,29 @@ def _flock_holder_pid(fd: int) -> int | None:
     return _header_pid(fd)
 
 
+def station_holder_pid(station: str) -> int | None:
+    """The pid of the live controller that holds ``station``'s segment, or None.
+
+    A server that starts after its predecessor was killed finds the controller that outlived
+    it this way (the controller runs in a session of its own), and adopts it instead of
+    starting a second one that could not take the station anyway.
+    """
+    try:
+        fd = os.open(segment_path(station), os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _flock_holder_pid(fd)
+            return pid if pid is not None and _pid_alive(pid) else None
+        fcntl.flock(fd, fcntl.LOCK_UN)  # nobody holds it: a stale segment
+        return None
+    finally:
+        os.close(fd)
+
+
 def _header_pid(fd: int) -> int | None:
     """The controller pid written in the segment header, if the header is ours."""
     try:
@@ -546,6 +571,11 @@ def _header_pid(fd: int) -> int | None:
     except (OSError, struct.error):
         return None
     return int(fields[11]) if fields[0] == MAGIC else None
+
+
+def pid_alive(pid: int) -> bool:
+    """True if process ``pid`` exists and is not a zombie."""
+    return _pid_alive(pid)
 
 
 def _pid_alive(pid: int) -> bool:

@@ -60,7 +60,7 @@ FIT = {  # measured on the patient, mm and kg
 }
 
 
-class StepFailed(RuntimeError):
+class StepFailedError(RuntimeError):
     """The server refused a step; the message says which and why."""
 
 
@@ -78,7 +78,7 @@ def _detail(r: httpx.Response) -> str:
 
 
 class Console:
-    """A thin client of the LIMPACT API that raises :class:`StepFailed` on refusals."""
+    """A thin client of the LIMPACT API that raises :class:`StepFailedError` on refusals."""
 
     def __init__(self, base_url: str, timeout_s: float = 60.0) -> None:
         self.http = httpx.Client(base_url=base_url.rstrip("/") + API, timeout=timeout_s)
@@ -90,7 +90,7 @@ class Console:
 
     def _check(self, r: httpx.Response, step: str) -> httpx.Response:
         if r.status_code >= 400:
-            raise StepFailed(f"{step}: HTTP {r.status_code}: {_detail(r)}")
+            raise StepFailedError(f"{step}: HTTP {r.status_code}: {_detail(r)}")
         return r
 
     def get(self, path: str, step: str) -> Any:
@@ -102,7 +102,7 @@ class Console:
 
 def progress_bar(fraction: float, label: str, width: int = 30) -> None:
     """Draw a one-line progress bar on stderr."""
-    done = int(round(width * max(0.0, min(1.0, fraction))))
+    done = round(width * max(0.0, min(1.0, fraction)))
     bar = "#" * done + "-" * (width - done)
     end = "\n" if fraction >= 1.0 else ""
     sys.stderr.write(f"\r[{bar}] {100 * fraction:5.1f}% {label:<40.40}{end}")
@@ -147,7 +147,7 @@ def run(console: Console, out_dir: Path) -> Path:
         )
     ready = console.get(f"/sessions/{sid}/readiness", "read the readiness")
     if not ready["ready"]:
-        raise StepFailed("the session is not ready: " + "; ".join(ready["blocking"]))
+        raise StepFailedError("the session is not ready: " + "; ".join(ready["blocking"]))
     say("don checklist complete; session ready")
     protocol = console.post("/protocols", "create the protocol", json=PROTOCOL)
     say(f"protocol {protocol['name']!r} v{protocol['version']} ({protocol['duration_s']:.1f} s)")
@@ -161,7 +161,7 @@ def run(console: Console, out_dir: Path) -> Path:
         f"/protocols/{protocol['id']}/dry-run", "dry-run the protocol", json={"session_id": sid}
     )
     if dry["would_trip"]:
-        raise StepFailed(f"the dry-run predicts a safety trip: {dry['trip']}")
+        raise StepFailedError(f"the dry-run predicts a safety trip: {dry['trip']}")
     peaks = ", ".join(f"{j['joint']} {j['peak_torque_nm']:.1f} N m" for j in dry["joints"])
     say(f"dry-run: no trip; peak torques {peaks} ({dry['wall_time_s']:.1f} s)")
     trial = console.post(
@@ -179,7 +179,7 @@ def run(console: Console, out_dir: Path) -> Path:
         time.sleep(0.25)
     t = console.get(f"/trials/{trial['id']}", "read the trial")
     if t["status"] != "completed":
-        raise StepFailed(f"the trial ended {t['status']}: {t['reason']}")
+        raise StepFailedError(f"the trial ended {t['status']}: {t['reason']}")
     say(f"trial {t['run']}: {t['samples_recorded']} samples recorded, {t['lost_samples']} lost")
     r = console.http.post(f"/sessions/{sid}/export", json={"csv": False})
     console._check(r, "export the session")
@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         console.login(args.username, password)
         path = run(console, args.out)
-    except StepFailed as exc:
+    except StepFailedError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except httpx.HTTPError as exc:

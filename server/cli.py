@@ -1,4 +1,5 @@
-"""The server's command line: ``limpact serve``, ``limpact user ...``, ``limpact audit verify``.
+"""The server's command line: ``limpact serve``, ``user ...``, ``audit verify``, ``export``,
+``import``.
 
 ``controller/cli.py`` forwards these top-level commands to :func:`main`; ``python -m server``
 runs it directly.
@@ -9,10 +10,14 @@ runs it directly.
     limpact user passwd NAME [--password-file FILE]
     limpact user list
     limpact audit verify
+    limpact export --out FILE.zip [--patient CODE ...]   (server/portable.py, docs/export.md)
+    limpact import FILE.zip                               (into an empty installation)
 
 Every command honours ``--data-dir`` and ``LIMPACT_DATA_DIR`` (default ``./var``);
 ``LIMPACT_DATABASE_URL`` overrides where the database is. Bad arguments give one line naming the
 value and what is allowed, and exit code 2. ``audit verify`` exits 1 when the chain is broken.
+``export`` and ``import`` print their progress on stderr and the result on stdout; a refused
+or failed one exits 2 with one line saying why (an import then has changed nothing).
 """
 
 from __future__ import annotations
@@ -21,11 +26,14 @@ import argparse
 import getpass
 import logging
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from server.db.engine import Database
+    from server.portable import Progress
     from server.services import AppServices
 
 __all__ = ["main"]
@@ -86,6 +94,23 @@ def _build_parser() -> argparse.ArgumentParser:
     p = asub.add_parser(
         "verify", help="check the hash chain; names every changed/removed/inserted row"
     )
+    _add_data_dir(p)
+
+    p = sub.add_parser(
+        "export", help="write the database (or chosen patients) and recordings to a zip file"
+    )
+    p.add_argument("--out", type=Path, required=True, help="the archive to write (a new file)")
+    p.add_argument(
+        "--patient",
+        action="append",
+        dest="patients",
+        metavar="CODE",
+        default=None,
+        help="export only this patient and what hangs off it (repeatable)",
+    )
+    _add_data_dir(p)
+    p = sub.add_parser("import", help="load an export archive into an empty installation")
+    p.add_argument("archive", type=Path, help="a zip file written by limpact export")
     _add_data_dir(p)
     return parser
 
@@ -256,6 +281,110 @@ def _audit(args: argparse.Namespace) -> int:
     return 1
 
 
+class _ProgressPrinter:
+    """Prints :class:`server.portable.Progress` reports on stderr, at most a few a second
+    (each step's first and last report always)."""
+
+    def __init__(self, min_interval_s: float = 0.5) -> None:
+        self._min_interval_s = min_interval_s
+        self._last: tuple[str, str] | None = None
+        self._last_t = 0.0
+
+    def __call__(self, p: Progress) -> None:
+        now = time.monotonic()
+        step = (p.action, p.item)
+        if step == self._last and p.done < p.total and now - self._last_t < self._min_interval_s:
+            return
+        self._last, self._last_t = step, now
+        if p.unit == "bytes":
+            amount = f"{p.done / 1e6:.1f}/{p.total / 1e6:.1f} MB"
+        else:
+            amount = f"{p.done}/{p.total}"
+        sys.stderr.write(f"{p.action} {p.item} {amount}\n")
+        sys.stderr.flush()
+
+
+def _counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{n} {name}" for name, n in counts.items())
+
+
+def _open_data(args: argparse.Namespace) -> tuple[Path, Database, bytes]:
+    """The data directory, the (migrated) database and the audit key, without the rest of
+    the services: no built-in protocols stored and no trial recovery, so that an export can
+    run beside a live server (whose running trial the recovery would close)."""
+    from server.core.config import Settings
+    from server.db.engine import Database
+    from server.db.migrate import upgrade
+    from server.domain.audit import audit_key
+
+    settings = _settings(args)
+    assert isinstance(settings, Settings)
+    key = audit_key(settings.secret())  # creates the data directory (0700) and the secret
+    db = Database.open(settings.sqlalchemy_url)
+    try:
+        upgrade(db.engine)
+    except BaseException:
+        db.close()
+        raise
+    return settings.data_dir, db, key
+
+
+def _export(args: argparse.Namespace) -> int:
+    from server.portable import export_archive
+
+    data_dir, db, key = _open_data(args)
+    try:
+        result = export_archive(
+            db=db,
+            key=key,
+            data_dir=data_dir,
+            out=args.out,
+            patient_codes=args.patients,
+            progress=_ProgressPrinter(),
+        )
+    finally:
+        db.close()
+    for m in result.missing_recordings:
+        sys.stderr.write(
+            f"limpact: warning: the recording of trial {m.trial_id} ({m.recording_path}) is "
+            "not in the data directory; its trial is exported without it\n"
+        )
+    if not result.source_chain_ok:
+        sys.stderr.write(
+            "limpact: warning: this installation's audit trail does not verify (limpact audit "
+            "verify names the rows); the archive says so\n"
+        )
+    print(
+        f"exported {_counts(result.counts)}, {result.recordings} recordings to {result.path} "
+        f"({result.bytes} bytes, sha256 {result.sha256})"
+    )
+    return 0
+
+
+def _import(args: argparse.Namespace) -> int:
+    from server.portable import import_archive
+
+    data_dir, db, key = _open_data(args)
+    try:
+        result = import_archive(
+            db=db, key=key, data_dir=data_dir, archive=args.archive, progress=_ProgressPrinter()
+        )
+    finally:
+        db.close()
+    print(
+        f"imported {_counts(result.counts)}, {result.recordings} recordings from "
+        f"{args.archive} (sha256 {result.archive_sha256})"
+    )
+    if result.users_mapped:
+        print(f"mapped to the existing accounts: {', '.join(result.users_mapped)}")
+    if result.users_created:
+        print(
+            f"imported accounts without passwords: {', '.join(result.users_created)}; "
+            "set them with: limpact user passwd NAME"
+        )
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run a server command; returns the exit code."""
     from server.core.config import InsecureSecretError
@@ -266,6 +395,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _serve(args)
         if args.command == "user":
             return _user(args)
+        if args.command == "export":
+            return _export(args)
+        if args.command == "import":
+            return _import(args)
         return _audit(args)
     except InsecureSecretError as exc:
         sys.stderr.write(f"limpact: error: {exc}\n")

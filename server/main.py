@@ -94,6 +94,9 @@ def create_app(
                 svc.supervisor.stop()
             if svc.monitor is not None:
                 svc.monitor.stop()
+            if svc.server_lock is not None:
+                os.close(svc.server_lock)  # releases the data directory for the next server
+                svc.server_lock = None
 
     app = FastAPI(
         title="LIMPACT server",

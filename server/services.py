@@ -5,13 +5,16 @@ supervisor, and the trial manager."""
 
 from __future__ import annotations
 
+import fcntl
 import logging
+import os
 import shlex
 import sys
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import select
@@ -81,6 +84,7 @@ class AppServices:
     monitor: StationMonitor | None = None
     supervisor: ControllerSupervisor | None = None
     trials: TrialManager | None = None
+    server_lock: int | None = None  # fd of <data dir>/server.lock while this process serves
     auth_cache: AuthCache = field(default_factory=AuthCache)
     started_monotonic: float = field(default_factory=time.monotonic)
 
@@ -153,6 +157,24 @@ def _record_controller_event(services: AppServices, action: str, detail: dict[st
         session.commit()
 
 
+def _take_server_lock(data_dir: Path) -> int:
+    """Hold ``<data dir>/server.lock`` for the process's lifetime; refuse a second server."""
+    path = Path(data_dir) / "server.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise RuntimeError(
+            f"another server (pid {other}) runs on the data directory {data_dir}; allowed: one "
+            "server per data directory"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
 def _recover_trials(services: AppServices) -> None:
     """Close the trials a server that died left running (see :func:`server.trial_manager.recover`).
 
@@ -188,8 +210,11 @@ def build_services(
     with db.writer() as session:
         if seed_builtins(session=session, key=services.audit_key):
             session.commit()
-    _recover_trials(services)
     if monitor:
+        # Only the one server of a data directory runs trials, and so only it may close the
+        # trials a dead predecessor left running (a CLI command beside it must not).
+        services.server_lock = _take_server_lock(settings.data_dir)
+        _recover_trials(services)
         services.monitor = StationMonitor(settings.station)
         services.trials = TrialManager(services)
     if controller_command is not None:
@@ -198,5 +223,6 @@ def build_services(
             monitor=services.monitor,
             log_path=settings.data_dir / "controller.log",
             on_event=lambda action, detail: _record_controller_event(services, action, detail),
+            station=settings.station,
         )
     return services

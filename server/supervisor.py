@@ -10,6 +10,11 @@ A watcher thread notices when the child exits unexpectedly. It logs an error, re
 through :meth:`ControllerSupervisor.status` (exit code, time, the safety state it was last seen
 in) and calls ``on_event("controller.died", ...)`` (the app writes it to the audit trail).
 
+A controller that outlived a killed server (it runs in a session of its own, so a kill -9 of
+the server leaves it playing until its heartbeat watchdog trips) is *adopted* by the next
+server: the supervisor finds the live holder of the station's segment and watches and stops
+that process instead of starting a second controller that could not take the station.
+
 Restart policy:
 
 * a controller that died while **ARMED or RUNNING** (or powered: IDLE, or with a fault latched)
@@ -36,6 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from controller.link import pid_alive, station_holder_pid
 from server.station import StationMonitor
 
 __all__ = ["AUTO_RESTART_STATES", "ControllerSupervisor", "RestartRefusedError", "SupervisorStatus"]
@@ -65,6 +71,32 @@ class SupervisorStatus:
     auto_restart_blocked: str | None
 
 
+class _Adopted:
+    """A controller process that is not our child (see the module doc), behind the part of the
+    ``Popen`` interface the supervisor uses. Its exit code cannot be known: -1."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None and not pid_alive(self.pid):
+            self.returncode = -1
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        end = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if end is not None and time.monotonic() >= end:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout or 0.0)
+            time.sleep(0.02)
+        assert self.returncode is not None
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        os.kill(self.pid, sig)
+
+
 class ControllerSupervisor:
     """The controller child process and its restart policy (see the module doc)."""
 
@@ -79,6 +111,7 @@ class ControllerSupervisor:
         max_auto_restarts: int = 3,
         auto_restart_window_s: float = 60.0,
         poll_period_s: float = 0.1,
+        station: str | None = None,
     ) -> None:
         if not command:
             raise ValueError("command [] is empty; allowed: a program and its arguments")
@@ -91,7 +124,9 @@ class ControllerSupervisor:
         self._window_s = auto_restart_window_s
         self._poll_s = poll_period_s
         self._lock = threading.RLock()
-        self._proc: subprocess.Popen[bytes] | None = None
+        self._station = station
+        self.adopted = False
+        self._proc: subprocess.Popen[bytes] | _Adopted | None = None
         self._log: IO[bytes] | None = None
         self._stopping = False
         self._started_at: dt.datetime | None = None
@@ -119,6 +154,22 @@ class ControllerSupervisor:
                 self._watcher.start()
 
     def _spawn(self) -> None:
+        holder = station_holder_pid(self._station) if self._station else None
+        if holder is not None and holder != os.getpid():
+            self._proc = _Adopted(holder)
+            self.adopted = True
+            self._stopping = False
+            self._started_at = dt.datetime.now(dt.UTC)
+            self._last_state = None
+            logger.warning(
+                "a controller (pid %d) already runs station %r, left by a server that stopped; "
+                "adopting it instead of starting another",
+                holder,
+                self._station,
+            )
+            self._emit("controller.adopted", {"pid": holder})
+            return
+        self.adopted = False
         if self._log_path is not None and self._log is None:
             self._log_path.parent.mkdir(parents=True, exist_ok=True)
             self._log = open(self._log_path, "ab")  # noqa: SIM115 - kept open for the child
@@ -151,7 +202,7 @@ class ControllerSupervisor:
                     proc.pid,
                     self._stop_timeout_s,
                 )
-                with contextlib.suppress(ProcessLookupError):
+                with contextlib.suppress(ProcessLookupError, PermissionError):
                     os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(timeout=5.0)
         return proc.returncode

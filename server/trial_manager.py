@@ -197,9 +197,6 @@ class TrialManager:
             refuse(f"session {session_id} is closed")
         if not ready.ready:
             refuse("the trial cannot start: " + "; ".join(ready.blocking))
-        snap = svc.monitor.snapshot() if svc.monitor is not None else None
-        if snap is not None and snap.armed_or_running:
-            refuse(reason=f"the station is {snap.safety_state}: a program is under way")
         # 3. the protocol against this patient's limits
         limits = session_limits(fit_result)
         checked = check(body, limits)

@@ -1,0 +1,205 @@
+"""A real ``limpact serve`` (with its simulated controller) for fault tests and benchmarks.
+
+:class:`LiveServer` starts ``python -m server serve`` on a free loopback port in a data
+directory of its own, with a clinician account, and can kill it (``SIGKILL``, for real) and
+start it again on the same data. :func:`ready_session` makes a session a trial may start in
+(patient, fit, don checklist). Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[2]
+
+PATIENT: dict[str, Any] = {
+    "birth_year": 1960,
+    "sex": "female",
+    "body_mass_kg": 70.0,
+    "height_m": 1.7,
+    "affected_side": "left",
+    "diagnosis": "ischaemic stroke",
+}
+FIT: dict[str, Any] = {
+    "upper_arm_length_mm": 300,
+    "forearm_length_mm": 240,
+    "upper_arm_circumference_mm": 100,
+    "forearm_circumference_mm": 80,
+    "weight_support_fraction": 0.5,
+}
+
+
+def prbs_protocol(name: str, seconds: float, amplitude_nm: float = 3.0) -> dict[str, Any]:
+    """An elbow torque PRBS protocol of about ``seconds`` (10-bit, 4 ms bits, periods)."""
+    period_s = 1023 * 0.004
+    periods = max(1, round((seconds - 1.0) / period_s))
+    return {
+        "name": name,
+        "blocks": [
+            {
+                "kind": "torque_prbs",
+                "joints": ["q4"],
+                "amplitude_nm": amplitude_nm,
+                "prbs_bits": 10,
+                "bit_period_s": 0.004,
+                "periods": periods,
+            }
+        ],
+    }
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
+    """Poll ``cond`` until it returns something true; raise after ``timeout_s``."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        with contextlib.suppress(httpx.HTTPError, KeyError, ValueError):
+            got = cond()
+            if got:
+                return got
+        time.sleep(0.05)
+    raise TimeoutError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+class LiveServer:
+    """``limpact serve`` in ``work`` (see the module docstring)."""
+
+    def __init__(self, work: Path, *, station: str | None = None, realtime: bool = False) -> None:
+        self.work = Path(work)
+        self.data = self.work / "data"
+        self.station = station or f"live{secrets.token_hex(4)}"
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}/api/v1"
+        self.password = secrets.token_urlsafe(15)
+        self.realtime = realtime
+        (self.work / "pw").write_text(self.password + "\n")
+        self.env = {k: v for k, v in os.environ.items() if not k.startswith("LIMPACT_")}
+        self.proc: subprocess.Popen[bytes] | None = None
+        self._log: IO[bytes] | None = None
+        self.client: httpx.Client | None = None
+        self._server(
+            "user", "add", "live", "--role", "clinician", "--password-file", str(self.work / "pw")
+        )
+
+    def _server(self, *args: str) -> None:
+        subprocess.run(
+            [sys.executable, "-m", "server", *args, "--data-dir", str(self.data)],
+            cwd=ROOT,
+            env=self.env,
+            check=True,
+            capture_output=True,
+            timeout=120,
+        )
+
+    # ---- lifetime --------------------------------------------------------------------------
+    def start(self, timeout_s: float = 60.0) -> LiveServer:
+        """Start the server; wait until it answers and its controller is alive."""
+        cmd = [
+            sys.executable, "-m", "server", "serve", "--data-dir", str(self.data),
+            "--port", str(self.port), "--station", self.station,
+        ]  # fmt: skip
+        if not self.realtime:
+            cmd += [
+                "--controller-command",
+                "{python} -m controller.cli controller --station {station} --backend {backend} "
+                "--no-realtime",
+            ]
+        self._log = open(self.work / "server.log", "ab")  # noqa: SIM115 - closed in stop/kill
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=self._log,
+                                     stderr=self._log)  # fmt: skip
+        wait_for(lambda: httpx.get(f"{self.base}/health", timeout=1.0).status_code == 200,
+                 timeout_s, "the server")  # fmt: skip
+        token = httpx.post(
+            f"{self.base}/auth/token", data={"username": "live", "password": self.password}
+        ).json()["access_token"]
+        self.client = httpx.Client(
+            base_url=self.base, headers={"Authorization": f"Bearer {token}"}, timeout=30.0
+        )
+        wait_for(lambda: self.status()["alive"], timeout_s, "the controller")
+        return self
+
+    def status(self) -> dict[str, Any]:
+        assert self.client is not None
+        return dict(self.client.get("/status").json()["controller"])
+
+    def kill(self) -> None:
+        """SIGKILL the server (its controller, in a session of its own, lives on)."""
+        assert self.proc is not None
+        os.kill(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(timeout=10)
+        self._close()
+
+    def stop(self) -> None:
+        """SIGTERM the server (it stops its controller) and wait."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        self._close()
+        pid = _holder(self.station)
+        if pid is not None:  # a controller nobody stopped (a server killed last): stop it
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGTERM)
+
+    def _close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    # ---- helpers -------------------------------------------------------------------------
+    def api(self) -> httpx.Client:
+        assert self.client is not None
+        return self.client
+
+    def post(self, path: str, **kw: Any) -> Any:
+        r = self.api().post(path, **kw)
+        if r.status_code >= 400:
+            raise AssertionError(f"POST {path}: {r.status_code} {r.text[:400]}")
+        return r.json()
+
+    def reset_fault_if_latched(self) -> None:
+        """After a kill the adopted controller has HEARTBEAT_LOST latched: reset it."""
+        st = self.status()
+        if st["safety_state"] in ("FAULT", "ESTOP") or st["faults"]:
+            self.post("/status/reset-fault", json={"reason": "server restarted after a crash"})
+            wait_for(lambda: self.status()["safety_state"] in ("OFF", "IDLE"), 10.0, "reset")
+
+    def ready_session(self, code: str) -> str:
+        """A session with a fit and a complete don checklist; returns its id."""
+        p = self.post("/patients", json={**PATIENT, "code": code})
+        sid = str(self.post("/sessions", json={"patient_id": p["id"]})["id"])
+        self.post(f"/sessions/{sid}/fit", json=FIT)
+        cl = self.post(f"/sessions/{sid}/checklists", json={"kind": "don"})
+        for step in cl["steps"]:
+            self.post(f"/sessions/{sid}/checklists/{cl['id']}/steps/{step['key']}/confirm",
+                      json={})  # fmt: skip
+        return sid
+
+
+def _holder(station: str) -> int | None:
+    from controller.link import station_holder_pid
+
+    return station_holder_pid(station)

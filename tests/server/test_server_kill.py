@@ -1,0 +1,81 @@
+"""kill -9 of a live ``limpact serve`` during a trial, for real: the finished trial stays
+complete and checksummed, the unfinished one stays readable, loses less than a second and is
+closed as interrupted by the next server, which adopts the controller that outlived the first
+and runs the next trial on it."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from server.recording import read_recording, sha256_file
+from tests.server.live import LiveServer, prbs_protocol, wait_for
+
+
+@pytest.fixture
+def live(tmp_path: Path) -> Iterator[LiveServer]:
+    srv = LiveServer(tmp_path).start()
+    yield srv
+    srv.stop()
+
+
+def _recording(srv: LiveServer, sid: str, tid: str) -> Path:
+    return srv.data / "recordings" / sid / f"{tid}.arrows"
+
+
+def test_a_killed_server_loses_under_a_second_and_the_next_one_carries_on(
+    live: LiveServer,
+) -> None:
+    sid = live.ready_session("KILL-1")
+    short = live.post("/protocols", json=prbs_protocol("kill short", 3.0))
+    long = live.post("/protocols", json=prbs_protocol("kill long", 12.0))
+    first = live.post(f"/sessions/{sid}/trials", json={"protocol_id": short["id"]})
+    done = wait_for(
+        lambda: (t := live.api().get(f"/trials/{first['id']}").json())["status"] != "running" and t,
+        30.0,
+        "the first trial",
+    )
+    assert done["status"] == "completed" and done["lost_samples"] == 0
+    second = live.post(f"/sessions/{sid}/trials", json={"protocol_id": long["id"]})
+    wait_for(
+        lambda: live.api().get(f"/trials/{second['id']}/progress").json()["percent"] > 30,
+        30.0,
+        "30 % of the second trial",
+    )
+    controller_pid = live.status()["pid"]
+    live.kill()
+    time.sleep(0.5)
+    live.start()
+    st = live.status()
+    assert st["pid"] == controller_pid, "the new server must adopt the surviving controller"
+    assert st["supervisor"]["running"]
+    assert "HEARTBEAT_LOST" in st["faults"]  # it tripped when the heartbeat stopped
+    # the finished trial: untouched, complete, checksum still right
+    t1 = live.api().get(f"/trials/{first['id']}").json()
+    assert t1["status"] == "completed" and t1["recording_complete"]
+    assert sha256_file(_recording(live, sid, first["id"])) == t1["recording_sha256"]
+    # the unfinished one: closed as interrupted, readable, < 1 s lost, and counted
+    t2 = live.api().get(f"/trials/{second['id']}").json()
+    assert t2["status"] == "interrupted" and "server stopped" in t2["reason"]
+    assert t2["lost_samples"] is not None and 0 <= t2["lost_samples"] < 1000
+    rec = read_recording(_recording(live, sid, second["id"]))
+    assert rec.n_samples == t2["samples_recorded"] > 3000
+    assert rec.gaps() == 0
+    assert t2["samples_played"] == t2["samples_recorded"] + t2["lost_samples"] or (
+        t2["samples_played"] == t2["n_samples"]
+    )
+    events = live.api().get(f"/sessions/{sid}/events").json()["data"]
+    assert "trial_interrupted" in [e["kind"] for e in events]
+    # after a reset the next trial runs on the adopted controller
+    live.reset_fault_if_latched()
+    third = live.post(f"/sessions/{sid}/trials", json={"protocol_id": short["id"]})
+    t3 = wait_for(
+        lambda: (t := live.api().get(f"/trials/{third['id']}").json())["status"] != "running" and t,
+        30.0,
+        "the third trial",
+    )
+    assert t3["status"] == "completed" and t3["lost_samples"] == 0
+    assert t3["run"] == 3
