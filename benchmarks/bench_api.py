@@ -144,11 +144,13 @@ class _Conn:
         self.reader = self.writer = None
 
 
-async def _load(
-    port: int, auth: str, ids: dict[str, list[str]], rate: float, seconds: float
-) -> tuple[list[float], int, dict[int, int]]:
+Choices = list[tuple[int, Any]]
+
+
+def read_mix(ids: dict[str, list[str]], *, audit: bool = True) -> Choices:
+    """The weighted mix of API reads: (weight, path maker)."""
     pats, sess = ids["patients"], ids["sessions"]
-    choices = [
+    choices: Choices = [
         (3, lambda: "/api/v1/status"),
         (1, lambda: "/api/v1/status/safety"),
         (2, lambda: "/api/v1/patients?limit=20"),
@@ -158,9 +160,23 @@ async def _load(
         (3, lambda: f"/api/v1/sessions/{random.choice(sess)}"),
         (2, lambda: f"/api/v1/sessions/{random.choice(sess)}/events"),
         (2, lambda: f"/api/v1/sessions/{random.choice(sess)}/fit"),
-        (1, lambda: "/api/v1/audit?limit=20"),
         (1, lambda: "/api/v1/auth/me"),
     ]
+    if audit:
+        choices.append((1, lambda: "/api/v1/audit?limit=20"))
+    return choices
+
+
+async def _load(
+    port: int,
+    auth: str,
+    ids: dict[str, list[str]],
+    rate: float,
+    seconds: float,
+    choices: Choices | None = None,
+) -> tuple[list[float], int, dict[int, int]]:
+    """Open-loop load: ``rate`` requests/s for ``seconds`` from ``choices`` (default the mix)."""
+    choices = choices or read_mix(ids)
     weights = [w for w, _ in choices]
     latencies: list[float] = []
     codes: dict[int, int] = {}
