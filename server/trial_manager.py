@@ -109,6 +109,7 @@ class _Active:
     runner: TrialRunner
     client: LinkClient
     program: CompiledProgram
+    stored: bool = False  # the outcome is in the database
 
 
 class TrialManager:
@@ -440,6 +441,7 @@ class TrialManager:
         finally:
             active = self._active
             if active is not None and active.trial_id == trial_id:
+                active.stored = True
                 with contextlib.suppress(Exception):
                     active.client.detach()
             with self._finished:
@@ -456,7 +458,8 @@ class TrialManager:
         if t is None:
             raise NotFoundError(f"trial {trial_id} not found")
         a = self._active
-        if a is not None and a.trial_id == trial_id and a.runner.result is None:
+        if a is not None and a.trial_id == trial_id and not a.stored:
+            # running, or ended and its outcome not stored yet: the runner knows best
             p = a.runner.progress()
             return TrialProgress(
                 trial_id=trial_id,

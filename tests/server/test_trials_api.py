@@ -173,7 +173,7 @@ def test_a_trial_plays_is_recorded_completely_and_locks_its_protocol(live: Api) 
     r = _start(live, s["id"], p["id"])
     assert r.status_code == 201, r.text
     t = _finish(live, r.json()["id"])
-    assert t["status"] == "completed", t
+    assert t["status"] == "completed", (t["status"], t["reason"], t["trip"])
     assert t["samples_played"] == t["n_samples"]
     assert t["lost_samples"] == 0 and t["recording_complete"]
     with live.services.db.reader() as db:
@@ -251,7 +251,7 @@ def test_the_session_export_is_a_checksummed_bids_bundle_for_clinicians(live: Ap
     s = _ready_session(live)
     p = _protocol(live, PRBS)
     t = _finish(live, _start(live, s["id"], p["id"]).json()["id"])
-    assert t["status"] == "completed"
+    assert t["status"] == "completed", (t["status"], t["reason"], t["trip"])
     url = f"/api/v1/sessions/{s['id']}/export"
     assert live.client.post(url, json={}, headers=live.as_role("operator")).status_code == 403
     r = live.client.post(url, json={"csv": True}, headers=live.as_role("clinician"))
