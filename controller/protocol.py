@@ -590,6 +590,22 @@ def compile_protocol(
     qds.append(np.zeros((tail, N_JOINTS)))
     taus.append(np.zeros((tail, N_JOINTS)))
     ref_q = np.concatenate(qs or [zeros])
+    if ref_q.shape[0] > round(MAX_PROGRAM_S / DT_S):
+        # validate() cannot know the transfer move from the current pose; it may tip it over
+        raise ProtocolError(
+            [
+                Problem(
+                    "start_pose_rad",
+                    list(protocol.start_pose_rad),
+                    f"a program of <= {MAX_PROGRAM_S:g} s including the move from the arm's "
+                    "current pose",
+                    f"with the move from the arm's current pose the program lasts "
+                    f"{ref_q.shape[0] * DT_S:.1f} s; the program buffer holds "
+                    f"{MAX_PROGRAM_S:g} s (shorten the protocol or move the arm nearer its "
+                    "start pose)",
+                )
+            ]
+        )
     ref_q = np.clip(ref_q, ROM_MIN_RAD, ROM_MAX_RAD)
     return CompiledProgram(
         mode, ref_q, np.concatenate(qds), np.concatenate(taus), events, items, protocol.seed

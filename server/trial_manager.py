@@ -35,14 +35,14 @@ from sqlalchemy.orm import Session
 
 from controller.device import DT_S, N_JOINTS
 from controller.link import Ack, CommandKind, LinkClient, LinkError
-from controller.protocol import CompiledProgram, compile_protocol
+from controller.protocol import CompiledProgram, ProtocolError, compile_protocol
 from controller.safety import SafetyLimits, SafetyState
 from server.core.errors import ConflictError, NotFoundError, UnavailableError
 from server.crud.protocols import ProtocolInvalidError, get_protocol, lock
 from server.crud.sessions import add_event, get_session, readiness
 from server.db.models import ClinicalSession, Fit, Protocol, Trial, User, utcnow
 from server.domain import audit
-from server.domain.protocols import check, session_limits
+from server.domain.protocols import check, session_limits, translate
 from server.recording import read_recording, sha256_file
 from server.schemas.protocol import ProtocolBody
 from server.schemas.trial import TrialProgress, TrialPublic
@@ -224,7 +224,23 @@ class TrialManager:
             raise  # unreachable: _refuse raises
         try:
             pose = self._current_pose(client)
-            program = compile_protocol(checked.protocol, limits, current_pose_rad=pose)
+            try:
+                program = compile_protocol(checked.protocol, limits, current_pose_rad=pose)
+            except ProtocolError as exc:  # the move from the current pose makes it too long
+                problems = translate(exc.problems, body)
+                with svc.db.writer() as s:
+                    audit.append(
+                        session=s,
+                        key=svc.audit_key,
+                        user=actor,
+                        action="trial.refused",
+                        target_type="session",
+                        target_id=session_id,
+                        after={"protocol_id": protocol_id},
+                        reason=problems[0].message,
+                    )
+                    s.commit()
+                raise ProtocolInvalidError(problems, prefix=("protocol", "body")) from None
             trial = self._insert(session_id, protocol_id, actor, program, limits)
             runner = TrialRunner(
                 client,

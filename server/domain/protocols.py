@@ -43,6 +43,7 @@ __all__ = [
     "session_limits",
     "to_body",
     "to_protocol",
+    "translate",
 ]
 
 _TORQUE_ONLY = set(TORQUE_KINDS) - {"rest"}
@@ -220,6 +221,11 @@ def _translate(problem: Problem, body: ProtocolBody) -> WireProblem:
             msg = f"{value!r} is not allowed; allowed {_to_deg_text(problem.allowed)}"
         return WireProblem(field, value, _to_deg_text(problem.allowed), msg)
     return WireProblem(field, value, problem.allowed, problem.message)
+
+
+def translate(problems: list[Problem], body: ProtocolBody) -> list[WireProblem]:
+    """Controller problems (SI paths and units) in wire terms."""
+    return [_translate(p, body) for p in problems]
 
 
 def protocol_kind(protocol: Protocol) -> str:

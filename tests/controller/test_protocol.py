@@ -134,6 +134,18 @@ def test_too_long_a_protocol_is_refused():
     assert "blocks" in paths(validate(p))
 
 
+def test_the_move_from_the_current_pose_counts_toward_the_program_buffer():
+    hold = Block("hold", duration_s=298.0)
+    p = Protocol("near full", (hold,), start_pose_rad=POSE)
+    assert validate(p) == []  # 298 s + 1 s lead/tail fits
+    assert compile_protocol(p, current_pose_rad=np.array(POSE)).duration_s <= 300.0
+    far = np.array(POSE) + np.array([0.0, 0.0, 0.0, -0.8])  # 0.8 rad away: a ~1.6 s move
+    with pytest.raises(ProtocolError) as err:
+        compile_protocol(p, current_pose_rad=far)
+    (problem,) = err.value.problems
+    assert problem.path == "start_pose_rad" and "300 s" in problem.message
+
+
 def test_compile_refuses_a_protocol_with_problems():
     with pytest.raises(ProtocolError) as err:
         compile_protocol(Protocol("", (Block("torque_prbs", joints=(9,), amplitude=1.0),)))
