@@ -21,8 +21,10 @@ Signal path per joint
    slides otherwise with Coulomb plus viscous friction. The torsion spring gives
    ``tau_s = K_s * (theta_m - q)``.
 
-Everything is SI: Pa, m^3/s, rad, N m. The per-tick update allocates no arrays beyond numpy's
-small temporaries; the per-joint arithmetic is plain floats.
+Everything is SI: Pa, m^3/s, rad, N m. The per-tick update allocates no arrays: the per-joint
+arithmetic runs in a loop compiled by numba (``_motor_kernel``, cached on disk after the first
+run), which the offline runner's speed needs; ``HydraulicMotors._step_python`` is the same
+arithmetic in Python, and the tests hold the two to identical results.
 """
 
 from __future__ import annotations
@@ -30,12 +32,99 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from controller import device
 from controller.device import DT_S, N_JOINTS
 
 __all__ = ["HydraulicMotors", "HydraulicParams", "second_order_zoh"]
+
+_ST_SPOOL, _ST_RATE, _ST_HF, _ST_HR, _ST_PL, _ST_TH, _ST_W, _ST_TAU, _ST_QV = range(9)
+
+
+@numba.njit(cache=True, nogil=True)
+def _motor_kernel(
+    state: np.ndarray,
+    delay: np.ndarray,
+    di: int,
+    dly: int,
+    cmds: np.ndarray,
+    qs: np.ndarray,
+    qds: np.ndarray,
+    powered: bool,
+    ps: float,
+    coef: np.ndarray,
+    ks_arr: np.ndarray,
+) -> None:
+    """One tick of the four motors in place on ``state`` (rows as STATE_ROWS); the same
+    arithmetic as :meth:`HydraulicMotors._step_python`, compiled."""
+    av00, av01, av10, av11 = coef[0], coef[1], coef[2], coef[3]
+    bv0, bv1 = coef[4], coef[5]
+    ah00, ah01, ah10, ah11 = coef[6], coef[7], coef[8], coef[9]
+    bh0, bh1 = coef[10], coef[11]
+    ov, kv, d, ct, cl = coef[12], coef[13], coef[14], coef[15], coef[16]
+    f_break, f_coul, f_visc, dt, inv_fs = coef[17], coef[18], coef[19], coef[20], coef[21]
+    lim = max(ps, 1.0)
+    for j in range(cmds.shape[0]):
+        cmd = cmds[j] * inv_fs if powered else 0.0
+        cmd = 1.0 if cmd > 1.0 else (-1.0 if cmd < -1.0 else cmd)
+        x = state[_ST_SPOOL, j]
+        xr = state[_ST_RATE, j]
+        x_new = av00 * x + av01 * xr + bv0 * cmd
+        xr = av10 * x + av11 * xr + bv1 * cmd
+        x = 1.0 if x_new > 1.0 else (-1.0 if x_new < -1.0 else x_new)
+        state[_ST_SPOOL, j] = x
+        state[_ST_RATE, j] = xr
+        if ov > 0.0:
+            ax = abs(x) - ov
+            opening = math.copysign(ax / (1.0 - ov), x) if ax > 0.0 else 0.0
+        else:
+            opening = x
+        pl = state[_ST_PL, j]
+        if opening > 0.0:
+            drop = ps - pl
+        elif opening < 0.0:
+            drop = ps + pl
+        else:
+            drop = 0.0
+        q_valve = kv * opening * math.sqrt(drop) if drop > 0.0 else 0.0
+        state[_ST_QV, j] = q_valve
+        if dly > 0:
+            delayed = delay[di, j]
+            delay[di, j] = q_valve
+        else:
+            delayed = q_valve
+        hf = state[_ST_HF, j]
+        hr = state[_ST_HR, j]
+        q_motor = ah00 * hf + ah01 * hr + bh0 * delayed
+        state[_ST_HR, j] = ah10 * hf + ah11 * hr + bh1 * delayed
+        state[_ST_HF, j] = q_motor
+        ks = ks_arr[j]
+        q = qs[j]
+        theta = state[_ST_TH, j]
+        w_old = state[_ST_W, j]
+        drive = d * pl - ks * (theta - q)
+        c_ks = ct * ks / d
+        w_slide = (q_motor - cl * pl + c_ks * qds[j]) / (d + c_ks)
+        if w_old != 0.0:
+            slide = (w_slide > 0.0) == (w_old > 0.0) and w_slide != 0.0
+        else:
+            slide = abs(drive) > f_break and (w_slide > 0.0) == (drive > 0.0)
+        if slide:
+            w = w_slide
+            theta += w * dt
+            tau_s = ks * (theta - q)
+            pl = (tau_s + math.copysign(f_coul, w) + f_visc * w) / d
+        else:
+            w = 0.0
+            tau_s = ks * (theta - q)
+            pl += dt / ct * (q_motor - cl * pl)
+        pl = lim if pl > lim else (-lim if pl < -lim else pl)
+        state[_ST_PL, j] = pl
+        state[_ST_TH, j] = theta
+        state[_ST_W, j] = w
+        state[_ST_TAU, j] = tau_s
 
 
 @dataclass(frozen=True)
@@ -113,10 +202,30 @@ class HydraulicMotors:
         self._ah = tuple(float(v) for v in ah.ravel())
         self._bh = tuple(float(v) for v in bh)
         self._ks_list = [float(k) for k in self.k_spring]
+        self._ks_arr = np.array(self._ks_list)
         self._delay_n = max(0, round(p.hose_delay_s / dt_s))
         self._kv = p.valve_max_flow_m3_s / math.sqrt(p.supply_pressure_pa)
         self.supply_pressure_pa = p.supply_pressure_pa
         self.powered = True
+        self._coef = np.array(
+            [
+                *self._av,
+                *self._bv,
+                *self._ah,
+                *self._bh,
+                p.valve_overlap,
+                self._kv,
+                p.displacement_m3_per_rad,
+                p.chamber_compliance_m3_per_pa,
+                p.leakage_m3_s_per_pa,
+                p.breakaway_friction_nm,
+                p.coulomb_friction_nm,
+                p.viscous_friction_nm_s_per_rad,
+                dt_s,
+                1.0 / p.valve_full_scale_v,
+            ],
+            dtype=float,
+        )
         self.reset()
 
     # -- state -----------------------------------------------------------------------------
@@ -152,6 +261,7 @@ class HydraulicMotors:
             setattr(self, name, self._state[i])
         self.motor_angle_rad[:] = q
         self._delay = [[0.0] * N_JOINTS for _ in range(max(self._delay_n, 1))]
+        self._delay_arr = np.zeros((max(self._delay_n, 1), N_JOINTS))
         self._delay_i = 0
         # The same torques as a list of floats, for callers that work per joint.
         self.spring_torque_list = [0.0] * N_JOINTS
@@ -171,6 +281,35 @@ class HydraulicMotors:
         self, valve_command_v: np.ndarray, joint_angle_rad: np.ndarray, joint_velocity: np.ndarray
     ) -> np.ndarray:
         """Advance one tick; return the spring torque acting on the joints (N m, (4,)).
+
+        ``joint_angle_rad`` and ``joint_velocity`` (rad/s) are the link side of the springs at
+        the start of the tick. The per-joint update runs in :func:`_motor_kernel`, compiled by
+        numba (the offline runner's speed depends on it); :meth:`_step_python` is the same
+        arithmetic in Python, which the tests hold it to.
+        """
+        dly = self._delay_n
+        _motor_kernel(
+            self._state,
+            self._delay_arr,
+            self._delay_i,
+            dly,
+            valve_command_v,
+            joint_angle_rad,
+            joint_velocity,
+            self.powered,
+            self.supply_pressure_pa,
+            self._coef,
+            self._ks_arr,
+        )
+        self.spring_torque_list[:] = self.spring_torque_nm.tolist()
+        if dly > 0:
+            self._delay_i = (self._delay_i + 1) % dly
+        return self.spring_torque_nm
+
+    def _step_python(
+        self, valve_command_v: np.ndarray, joint_angle_rad: np.ndarray, joint_velocity: np.ndarray
+    ) -> np.ndarray:
+        """The reference implementation of :meth:`step` in plain Python floats (tests compare).
 
         ``joint_angle_rad`` and ``joint_velocity`` (rad/s) are the link side of the springs at the
         start of the tick. The update is written per joint in plain floats: for four joints

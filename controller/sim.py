@@ -19,6 +19,7 @@ pump keeps its supply pressure.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from controller.backend import ActuatorCommand, SensorFrame
@@ -39,6 +40,71 @@ END_STOP_DAMPING_NM_S_PER_RAD = 20.0
 # Values are a choice, documented in docs/plant.md with the tracking results they give.
 JOINT_DAMPING_NM_S_PER_RAD = np.array([1.0, 1.6, 1.0, 0.6])
 JOINT_COULOMB_NM = np.array([2.5, 2.0, 1.5, 0.8])
+
+
+@numba.njit(cache=True, nogil=True)
+def _link_torques(
+    q: np.ndarray,
+    qd: np.ndarray,
+    ext: np.ndarray,
+    spring: np.ndarray,
+    coef: np.ndarray,
+    tau: np.ndarray,
+    stop_damped: np.ndarray,
+) -> None:
+    """Torques on the links: spring + external - viscous, plus the end-stop springs."""
+    n = q.shape[0]
+    k_stop = coef[4 * n]
+    for j in range(n):
+        v = qd[j]
+        x = q[j]
+        t_j = spring[j] + ext[j] - coef[2 * n + j] * v
+        lo = coef[j]
+        hi = coef[n + j]
+        if x < lo:
+            t_j += k_stop * (lo - x)
+            stop_damped[j] = True
+        elif x > hi:
+            t_j += k_stop * (hi - x)
+            stop_damped[j] = True
+        else:
+            stop_damped[j] = False
+        tau[j] = t_j
+
+
+@numba.njit(cache=True, nogil=True)
+def _link_velocity(
+    q: np.ndarray,
+    qd: np.ndarray,
+    qdd: np.ndarray,
+    inertia: np.ndarray,
+    locked: np.ndarray,
+    stop_damped: np.ndarray,
+    coef: np.ndarray,
+    dt: float,
+) -> None:
+    """Integrate one tick: velocity with the implicit end-stop damping and Coulomb friction,
+    then the angle (semi-implicit Euler)."""
+    n = q.shape[0]
+    c_stop = coef[4 * n + 1]
+    for j in range(n):
+        if locked[j]:
+            qd[j] = 0.0
+            continue
+        mj = inertia[j]
+        v = qd[j] + dt * qdd[j]
+        if stop_damped[j]:
+            v /= 1.0 + dt * c_stop / mj
+        dv = dt * coef[3 * n + j] / mj
+        if v > dv:
+            v -= dv
+        elif v < -dv:
+            v += dv
+        else:
+            v = 0.0
+        qd[j] = v
+    for j in range(n):
+        q[j] += qd[j] * dt
 
 
 class SimBackend:
@@ -79,11 +145,22 @@ class SimBackend:
         self._stop_hi_l = (ROM_MAX_RAD + END_STOP_MARGIN_RAD).tolist()
         self._coulomb = JOINT_COULOMB_NM.tolist()
         self._viscous = JOINT_DAMPING_NM_S_PER_RAD.tolist()
-        self._stop_damped = [False] * N_JOINTS
-        self._inertia: list[float] = []
         self._inertia_age = 0
-        self._locked_l = [False] * N_JOINTS
         self._tau = np.zeros(N_JOINTS)
+        self._stop_damped_arr = np.zeros(N_JOINTS, dtype=np.bool_)
+        self._inertia_arr = np.ones(N_JOINTS)
+        # per joint: end-stop low, high, viscous, Coulomb; then stiffness and damping of stops
+        self._link_coef = np.array(
+            [
+                *self._stop_lo_l,
+                *self._stop_hi_l,
+                *self._viscous,
+                *self._coulomb,
+                END_STOP_STIFFNESS_NM_PER_RAD,
+                END_STOP_DAMPING_NM_S_PER_RAD,
+            ],
+            dtype=float,
+        )
         self._truth = np.zeros((len(SensorFrame.ROWS), N_JOINTS))
 
         self.motors.reset(self.q)
@@ -100,7 +177,6 @@ class SimBackend:
         """Lock joints at their current angle (a fixture holds them)."""
         self.locked[:] = joints
         self.qd[self.locked] = 0.0
-        self._locked_l = [bool(x) for x in self.locked]
 
     def read(self, frame: SensorFrame) -> None:
         m = self.motors
@@ -123,60 +199,24 @@ class SimBackend:
         q, qd = self.q, self.qd
         tau_s = m.step(command.valve_command_v, q, qd)
         self.tau_spring_nm[:] = tau_s
-        # Link side, per joint in plain floats (cheaper than numpy on four elements): the
-        # spring, external and viscous torques and the end-stop springs go through the
-        # dynamics explicitly; the end-stop damping and the Coulomb friction are applied
-        # implicitly at the velocity level with each joint's own inertia (the diagonal of
-        # M(q)), which is stable for any inertia and makes a joint truly stick while the
-        # friction can hold it (the static errors of Table V's experiments).
+        # Link side, per joint in compiled loops (_link_torques, _link_velocity): the spring,
+        # external and viscous torques and the end-stop springs go through the dynamics
+        # explicitly; the end-stop damping and the Coulomb friction are applied implicitly at
+        # the velocity level with each joint's own inertia (the diagonal of M(q)), which is
+        # stable for any inertia and makes a joint truly stick while the friction can hold it
+        # (the static errors of Table V's experiments).
         tau = self._tau
-        qs = q.tolist()
-        qds = qd.tolist()
-        ext = self.tau_ext_nm.tolist()
-        ts = m.spring_torque_list
-        stop_damped = self._stop_damped
-        for j in range(N_JOINTS):
-            v = qds[j]
-            x = qs[j]
-            t_j = ts[j] + ext[j] - self._viscous[j] * v
-            lo = self._stop_lo_l[j]
-            hi = self._stop_hi_l[j]
-            if x < lo:
-                t_j += END_STOP_STIFFNESS_NM_PER_RAD * (lo - x)
-                stop_damped[j] = True
-            elif x > hi:
-                t_j += END_STOP_STIFFNESS_NM_PER_RAD * (hi - x)
-                stop_damped[j] = True
-            else:
-                stop_damped[j] = False
-            tau[j] = t_j
-        dt = self.dt_s
+        stop_damped = self._stop_damped_arr
+        _link_torques(q, qd, self.tau_ext_nm, tau_s, self._link_coef, tau, stop_damped)
         qdd = self.model.forward_dynamics(q, qd, tau)
         # Each joint's inertia changes slowly with the pose: refresh it every 10 ticks.
         if self._inertia_age <= 0:
-            self._inertia = self.model.mass_matrix(q).diagonal().tolist()
+            self._inertia_arr[:] = self.model.mass_matrix(q).diagonal()
             self._inertia_age = 10
         self._inertia_age -= 1
-        inertia = self._inertia
-        acc = qdd.tolist()
-        locked = self._locked_l
-        for j in range(N_JOINTS):
-            if locked[j]:
-                qd[j] = 0.0
-                continue
-            mj = inertia[j]
-            v = qds[j] + dt * acc[j]
-            if stop_damped[j]:
-                v /= 1.0 + dt * END_STOP_DAMPING_NM_S_PER_RAD / mj
-            dv = dt * self._coulomb[j] / mj
-            if v > dv:
-                v -= dv
-            elif v < -dv:
-                v += dv
-            else:
-                v = 0.0
-            qd[j] = v
-        q += qd * dt
+        _link_velocity(
+            q, qd, qdd, self._inertia_arr, self.locked, stop_damped, self._link_coef, self.dt_s
+        )
 
     def safe_state(self) -> None:
         self.motors.powered = False

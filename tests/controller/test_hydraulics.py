@@ -227,3 +227,27 @@ def test_breakaway_level_is_the_parameter() -> None:
     motors = HydraulicMotors(strong)
     angles = _ramp_joint_and_hold(motors, -2.0 / motors.k_spring, ramp_ticks=100, hold_ticks=100)
     np.testing.assert_array_equal(angles, 0.0)
+
+
+def test_the_compiled_step_equals_the_python_reference_bit_for_bit() -> None:
+    """_motor_kernel (numba) and _step_python do the same arithmetic: identical states over
+    saturating commands, stick-slip, power cuts and a supply pressure change."""
+    a, b = HydraulicMotors(), HydraulicMotors()
+    rng = np.random.default_rng(3)
+    q, qd = np.zeros(4), np.zeros(4)
+    for i in range(6000):
+        v = rng.standard_normal(4) * (3.0 if i % 1500 < 700 else 0.05)
+        if i == 2000:
+            a.powered = b.powered = False
+        if i == 3000:
+            a.powered = b.powered = True
+            a.set_supply_pressure(5e6)
+            b.set_supply_pressure(5e6)
+        ta = a.step(v, q, qd).copy()
+        tb = b._step_python(v, q, qd).copy()
+        np.testing.assert_array_equal(ta, tb)
+        np.testing.assert_array_equal(a._state, b._state)
+        assert a.spring_torque_list == b.spring_torque_list
+        q = q + 1e-3 * qd
+        qd = 0.95 * qd + 0.02 * ta
+    assert np.abs(a.motor_velocity_rad_s).max() > 0 or np.abs(a.spring_torque_nm).max() > 1.0
