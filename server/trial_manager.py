@@ -8,6 +8,10 @@ then hands it to a :class:`server.trials.TrialRunner` (limits, program buffer, a
 recording). A refusal at any step is audited and explained, and leaves nothing stored: the
 trial row is deleted again, the half-written recording too.
 
+Before anything is sent to the station, the protocol is dry-run on the patient's arm
+(:mod:`server.dryruns`; an operator's earlier dry-run of the same version and fit is reused):
+a predicted safety trip refuses the start, naming the fault, the time and the block.
+
 The outcome (completed, aborted, tripped with its faults, failed) is written when the runner
 finishes, with the recording's sample count, lost samples, size and SHA-256; every change of
 state is audited and noted in the session's events.
@@ -40,9 +44,10 @@ from controller.safety import SafetyLimits, SafetyState
 from server.core.errors import ConflictError, NotFoundError, UnavailableError
 from server.crud.protocols import ProtocolInvalidError, get_protocol, lock
 from server.crud.sessions import add_event, get_session, readiness
-from server.db.models import ClinicalSession, Fit, Protocol, Trial, User, utcnow
+from server.db.models import ClinicalSession, Fit, Patient, Protocol, Trial, User, utcnow
 from server.domain import audit
 from server.domain.protocols import check, session_limits, translate
+from server.dryruns import dry_run_for, trip_text
 from server.recording import read_recording, sha256_file
 from server.schemas.protocol import ProtocolBody
 from server.schemas.trial import TrialProgress, TrialPublic
@@ -182,6 +187,13 @@ class TrialManager:
                 .limit(1)
             ).scalar_one_or_none()
             fit_result = dict(fit.result) if fit is not None else None
+            fit_row = fit
+            patient = s.get(Patient, clinical.patient_id)
+            if fit is not None:
+                s.expunge(fit)
+            if patient is not None:
+                s.expunge(patient)
+            s.expunge(protocol)
 
         def refuse(reason: str) -> NoReturn:
             self._refuse(
@@ -216,7 +228,20 @@ class TrialManager:
                 )
                 s.commit()
             raise ProtocolInvalidError(checked.problems, prefix=("protocol", "body"))
-        # 4. the station's link, and the arm's pose for the program's start
+        # 4. the dry-run on the patient's arm must not predict a trip (the operator's own
+        #    dry-run of this version with this fit is reused)
+        if fit_row is not None:
+            key = (protocol_id, fit_row.id, 0)
+            report = svc.dry_runs.get(key)
+            if report is None:
+                report = dry_run_for(protocol, fit_row, patient, seed=0)
+                svc.dry_runs.put(key, report)
+            if report.trip is not None:
+                refuse(
+                    "the dry-run on the patient's arm predicts a safety trip: "
+                    f"{trip_text(report)}; change the protocol (amplitude, joints, start pose)"
+                )
+        # 5. the station's link, and the arm's pose for the program's start
         try:
             client = LinkClient.attach(svc.settings.station)
         except (LinkError, OSError) as exc:

@@ -229,18 +229,45 @@ def test_abort_stops_the_trial_and_keeps_its_reason(live: Api) -> None:
     assert r.status_code == 409
 
 
-def test_a_safety_trip_ends_the_trial_is_stored_and_blocks_the_next(live: Api) -> None:
+def test_a_protocol_the_dry_run_says_would_trip_is_refused_before_anything_moves(
+    live: Api,
+) -> None:
     s = _ready_session(live)
     heavy = copy.deepcopy(PRBS)
     heavy["name"] = "shoulder prbs"
     heavy["blocks"][0] |= {"joints": ["q2"], "amplitude_nm": 15.0}
     p = _protocol(live, heavy)
     r = _start(live, s["id"], p["id"])
-    assert r.status_code == 201, r.text
-    t = _finish(live, r.json()["id"])
+    assert r.status_code == 409, r.text
+    assert "predicts a safety trip: TORQUE_LIMIT" in r.json()["detail"]
+    assert _trial_count(live) == 0
+    status = live.client.get("/api/v1/status", headers=live.as_role("viewer")).json()
+    assert status["controller"]["safety_state"] in ("OFF", "IDLE")  # nothing was armed
+    got = live.client.get(f"/api/v1/protocols/{p['id']}", headers=live.as_role("viewer")).json()
+    assert not got["locked"]
+
+
+def test_a_safety_trip_ends_the_trial_is_stored_and_blocks_the_next(live: Api) -> None:
+    s = _ready_session(live)
+    long = copy.deepcopy(PRBS)
+    long["name"] = "long prbs"
+    long["blocks"][0] |= {"periods": 20}
+    p = _protocol(live, long)
+    tid = _start(live, s["id"], p["id"]).json()["id"]
+    _wait(
+        lambda: live.client.get(
+            f"/api/v1/trials/{tid}/progress", headers=live.as_role("viewer")
+        ).json()["percent"]
+        > 5,
+        what="5 %",
+    )
+    r = live.client.post("/api/v1/status/estop", headers=live.as_role("viewer"))
+    assert r.status_code == 200, r.text
+    t = _finish(live, tid)
     assert t["status"] == "tripped", t
-    assert "TORQUE_LIMIT" in t["faults"] and t["trip"]["faults"] == t["faults"]
-    assert t["samples_played"] < t["n_samples"]
+    assert "ESTOP" in t["faults"] and t["trip"]["faults"] == t["faults"]
+    assert t["trip"]["block"] is not None and 0 < t["trip"]["time_s"] < t["duration_s"]
+    assert 0 < t["samples_played"] < t["n_samples"] and t["lost_samples"] == 0
     assert "trial.tripped" in live.audit_actions()
     again = _start(live, s["id"], _protocol(live, PRBS | {"name": "after trip"})["id"])
     assert again.status_code == 409 and "fault latched" in again.json()["detail"]

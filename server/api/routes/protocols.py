@@ -3,7 +3,6 @@ version), validate and dry-run them."""
 
 from __future__ import annotations
 
-import math
 import uuid
 from typing import Annotated, Any
 
@@ -17,9 +16,9 @@ from server.crud import protocols as crud
 from server.crud import sessions as sessions_crud
 from server.crud.protocols import ProtocolInvalidError
 from server.db.models import ClinicalSession, Fit, Patient
-from server.domain.protocols import check, session_arm, session_limits
+from server.domain.protocols import check, session_limits
+from server.dryruns import dry_run_for, report_public
 from server.schemas.protocol import (
-    DryRunJoint,
     DryRunPublic,
     DryRunRequest,
     ProtocolBody,
@@ -155,57 +154,16 @@ def update_protocol(
     summary="Play the protocol in the simulator with a session's patient arm, fit and limits",
 )
 def dry_run_protocol(
-    protocol_id: uuid.UUID, body: DryRunRequest, session: SessionDep, _: OperatorUser
+    protocol_id: uuid.UUID,
+    body: DryRunRequest,
+    session: SessionDep,
+    _: OperatorUser,
+    services: ServicesDep,
 ) -> DryRunPublic:
-    from controller.dryrun import dry_run
-    from controller.protocol import compile_protocol
-
     p = crud.get_protocol(session=session, protocol_id=str(protocol_id))
     clinical = sessions_crud.get_session(session=session, session_id=str(body.session_id))
     fit = _fit_of(session, clinical)
     patient = session.get(Patient, clinical.patient_id)
-    inputs = dict(fit.inputs)
-    if "body_mass_kg" not in inputs and patient is not None:
-        inputs["body_mass_kg"] = patient.body_mass_kg
-    limits = session_limits(fit.result)
-    c = check(ProtocolBody.model_validate(p.body), limits)
-    if not c.valid or c.protocol is None:
-        raise ProtocolInvalidError(c.problems, prefix=("protocol", "body"))
-    try:
-        arm = session_arm(inputs, fit.result)
-    except (KeyError, ValueError) as exc:
-        raise ConflictError(f"the session's fit cannot give an arm model: {exc}") from exc
-    program = compile_protocol(c.protocol, limits)
-    report = dry_run(
-        program,
-        upper_arm_m=arm.upper_arm_m,
-        forearm_m=arm.forearm_m,
-        load=arm.load,
-        limits=limits,
-        seed=body.seed,
-    )
-    deg = math.degrees
-    return DryRunPublic(
-        completed=report.completed,
-        would_trip=report.trip is not None,
-        trip=report.trip,
-        duration_s=report.duration_s,
-        simulated_s=report.simulated_s,
-        wall_time_s=report.wall_time_s,
-        power_limit_w=report.peak_power_limit_w,
-        warnings=report.warnings,
-        joints=[
-            DryRunJoint(
-                joint=j.joint,
-                peak_torque_nm=round(j.peak_torque_nm, 3),
-                torque_limit_nm=j.torque_limit_nm,
-                peak_velocity_deg_s=round(deg(j.peak_velocity_rad_s), 2),
-                peak_power_w=round(j.peak_power_w, 2),
-                min_angle_deg=round(deg(j.min_angle_rad), 2),
-                max_angle_deg=round(deg(j.max_angle_rad), 2),
-                rom_use_pct=round(j.rom_use_pct, 1),
-                closest_to_limit_deg=round(deg(j.closest_to_limit_rad), 2),
-            )
-            for j in report.joints
-        ],
-    )
+    report = dry_run_for(p, fit, patient, seed=body.seed)
+    services.dry_runs.put((p.id, fit.id, body.seed), report)
+    return report_public(report)
