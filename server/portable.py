@@ -447,9 +447,11 @@ def export_archive(
     out: Path,
     patient_codes: Sequence[str] | None = None,
     progress: ProgressFn | None = None,
+    actor: User | None = None,
 ) -> ExportResult:
     """Write the database (or the patients with ``patient_codes``) and their recordings to
-    the zip file ``out`` (which must not exist); audit it as ``database.export``.
+    the zip file ``out`` (which must not exist); audit it as ``database.export`` (by
+    ``actor``: the API's user; None for the CLI).
 
     ``key`` is the installation's audit key (to check the chain at export); ``data_dir`` is
     where the trials' ``recording_path`` are relative to.
@@ -478,7 +480,7 @@ def export_archive(
             audit.append(
                 session=session,
                 key=key,
-                user=None,
+                user=actor,
                 action="database.export",
                 target_type="archive",
                 target_id=sha,

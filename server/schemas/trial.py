@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import datetime as dt
 import uuid
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from server.schemas.common import Reason
 
 __all__ = [
     "TRIAL_STATUSES",
+    "DatabaseExportRequest",
     "ExportRequest",
     "TrialAbort",
     "TrialCreate",
@@ -63,6 +64,19 @@ class ExportRequest(BaseModel):
     )
 
     csv: bool = Field(default=False, description="add a CSV of the full-rate data per trial")
+
+
+class DatabaseExportRequest(BaseModel):
+    """Which patients to export (by code); none: the whole database."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"patient_codes": ["LMP-0042"]}, {"patient_codes": []}]},
+    )
+
+    patient_codes: list[Annotated[str, StringConstraints(min_length=1, max_length=32)]] = Field(
+        default_factory=list, max_length=1000
+    )
 
 
 class TrialProgress(BaseModel):

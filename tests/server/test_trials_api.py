@@ -360,3 +360,32 @@ def test_recovery_closes_a_trial_left_running_and_counts_what_was_lost(live: Api
         f"/api/v1/sessions/{s['id']}/events", headers=live.as_role("viewer")
     ).json()["data"]
     assert "trial_interrupted" in [e["kind"] for e in events]
+
+
+def test_a_clinician_downloads_a_portable_export_of_chosen_patients(live: Api) -> None:
+    s = _ready_session(live)
+    p = _protocol(live, PRBS)
+    t = _finish(live, _start(live, s["id"], p["id"]).json()["id"])
+    assert t["status"] == "completed"
+    code = live.client.get(
+        f"/api/v1/patients/{s['patient_id']}", headers=live.as_role("viewer")
+    ).json()["code"]
+    other = live.patient()["code"]
+    url = "/api/v1/exports/database"
+    body = {"patient_codes": [code]}
+    assert live.client.post(url, json=body, headers=live.as_role("operator")).status_code == 403
+    r = live.client.post(url, json=body, headers=live.as_role("clinician"))
+    assert r.status_code == 200, r.text
+    assert hashlib.sha256(r.content).hexdigest() == r.headers["x-archive-sha256"]
+    zf = zipfile.ZipFile(io.BytesIO(r.content))
+    names = zf.namelist()
+    assert "manifest.json" in names
+    assert any(n.startswith("recordings/") for n in names)
+    patients = [n for n in names if "patients" in n]
+    text = b"".join(zf.read(n) for n in patients).decode()
+    assert code in text and other not in text
+    r = live.client.post(
+        url, json={"patient_codes": ["NOBODY-1"]}, headers=live.as_role("clinician")
+    )
+    assert r.status_code == 422 and "NOBODY-1" in r.text
+    assert "database.export" in live.audit_actions()

@@ -14,11 +14,12 @@ from sqlalchemy import func, select
 
 from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
-from server.core.errors import ConflictError, NotFoundError
+from server.core.errors import ConflictError, InvalidError, NotFoundError
 from server.crud import sessions as sessions_crud
-from server.db.models import Protocol, Trial
+from server.db.models import Protocol, Trial, utcnow
 from server.exports import export_session_bundle
 from server.schemas.trial import (
+    DatabaseExportRequest,
     ExportRequest,
     TrialAbort,
     TrialCreate,
@@ -173,6 +174,51 @@ def export_session(
         media_type="application/zip",
         filename=path.name,
         headers={"X-Bundle-SHA256": summary["sha256"]},
+    )
+
+
+@router.post(
+    "/exports/database",
+    response_class=FileResponse,
+    responses=responses(
+        {
+            200: {"content": {"application/zip": {}}, "description": "the archive (zip)"},
+            422: {"description": "An unknown patient code"},
+        },
+    ),
+    summary="Download a portable export of the database or of chosen patients (limpact import)",
+)
+def export_database(
+    body: DatabaseExportRequest,
+    user: ClinicianUser,
+    services: ServicesDep,
+    background: BackgroundTasks,
+) -> FileResponse:
+    from server.portable import PortableError, export_archive
+
+    tmp = Path(tempfile.mkdtemp(prefix="limpact-dbexport-", dir=services.settings.data_dir))
+    out = tmp / f"limpact-export-{utcnow().strftime('%Y%m%dT%H%M%SZ')}.zip"
+    try:
+        result = export_archive(
+            db=services.db,
+            key=services.audit_key,
+            data_dir=Path(services.settings.data_dir),
+            out=out,
+            patient_codes=body.patient_codes or None,
+            actor=user,
+        )
+    except PortableError as exc:
+        _remove(tmp)
+        raise InvalidError(("body", "patient_codes"), str(exc)) from None
+    except BaseException:
+        _remove(tmp)
+        raise
+    background.add_task(_remove, tmp)
+    return FileResponse(
+        result.path,
+        media_type="application/zip",
+        filename=result.path.name,
+        headers={"X-Archive-SHA256": result.sha256},
     )
 
 
