@@ -34,7 +34,13 @@ from server.station import StationMonitor
 from server.supervisor import ControllerSupervisor
 from server.trial_manager import TrialManager, recover
 
-__all__ = ["AppServices", "AuthCache", "build_services", "default_controller_command"]
+__all__ = [
+    "AppServices",
+    "AuthCache",
+    "ServerLockError",
+    "build_services",
+    "default_controller_command",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -159,6 +165,10 @@ def _record_controller_event(services: AppServices, action: str, detail: dict[st
         session.commit()
 
 
+class ServerLockError(ValueError):
+    """Another server holds the data directory."""
+
+
 def _take_server_lock(data_dir: Path) -> int:
     """Hold ``<data dir>/server.lock`` for the process's lifetime; refuse a second server."""
     path = Path(data_dir) / "server.lock"
@@ -168,7 +178,7 @@ def _take_server_lock(data_dir: Path) -> int:
     except BlockingIOError:
         other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
         os.close(fd)
-        raise RuntimeError(
+        raise ServerLockError(
             f"another server (pid {other}) runs on the data directory {data_dir}; allowed: one "
             "server per data directory"
         ) from None

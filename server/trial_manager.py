@@ -165,7 +165,12 @@ class TrialManager:
     def start(self, *, session_id: str, protocol_id: str, actor: User) -> Trial:
         """Start a trial (see the module docstring); raises on refusal, nothing started."""
         if not self._lock.acquire(blocking=False):
-            raise ConflictError("another trial is being started on this station; try again")
+            self._refuse(
+                actor=actor,
+                session_id=session_id,
+                protocol_id=protocol_id,
+                reason="another trial is being started on this station; try again",
+            )
         try:
             return self._start(session_id=session_id, protocol_id=protocol_id, actor=actor)
         finally:
@@ -226,6 +231,19 @@ class TrialManager:
                     reason="the protocol breaks the patient's limits: "
                     + "; ".join(f"{p.field}: {p.message}" for p in checked.problems[:5]),
                 )
+                row = s.get(ClinicalSession, session_id)
+                if row is not None:
+                    add_event(
+                        session=s,
+                        clinical=row,
+                        kind="trial_refused",
+                        user=actor,
+                        detail={
+                            "protocol_id": protocol_id,
+                            "reason": "the protocol breaks the patient's limits",
+                            "problems": [p.as_dict() for p in checked.problems[:20]],
+                        },
+                    )
                 s.commit()
             raise ProtocolInvalidError(checked.problems, prefix=("protocol", "body"))
         # 4. the dry-run on the patient's arm must not predict a trip (the operator's own
@@ -266,7 +284,9 @@ class TrialManager:
                     )
                     s.commit()
                 raise ProtocolInvalidError(problems, prefix=("protocol", "body")) from None
-            trial = self._insert(session_id, protocol_id, actor, program, limits)
+            trial = self._insert(
+                session_id, protocol_id, actor, program, limits, client.info.controller_pid
+            )
             runner = TrialRunner(
                 client,
                 self._send,
@@ -309,6 +329,7 @@ class TrialManager:
         actor: User,
         program: CompiledProgram,
         limits: SafetyLimits,
+        controller_pid: int,
     ) -> Trial:
         svc = self.services
         with svc.db.writer() as s:
@@ -351,6 +372,7 @@ class TrialManager:
                     for e in program.events
                 ],
                 n_samples=program.n_samples,
+                controller_pid=controller_pid,
                 recording_path="",
                 recording_complete=False,
             )
@@ -416,7 +438,6 @@ class TrialManager:
                     break
             time.sleep(0.02)
         rec = result.recording
-        path = self.data_dir / f"{RECORDINGS_DIR}"
         try:
             with svc.db.writer() as s:
                 t = s.get(Trial, trial_id)
@@ -478,7 +499,7 @@ class TrialManager:
                     )
                 s.commit()
         except Exception:
-            logger.exception("could not store the outcome of trial %s (%s)", trial_id, path)
+            logger.exception("could not store the outcome of trial %s", trial_id)
         finally:
             active = self._active
             if active is not None and active.trial_id == trial_id:
@@ -579,22 +600,24 @@ def recorded_progress(t: Trial, safety_state: str | None) -> TrialProgress:
     )
 
 
-def _lost_from_ring(
-    client: LinkClient | None, program_id: int | None, after_tick: int
-) -> int | None:
-    """Samples of program ``program_id`` the controller still holds in its ring after
-    ``after_tick`` while RUNNING: played, but not in the recording (None: cannot tell)."""
-    if client is None or program_id is None:
+def _lost_from_ring(client: LinkClient | None, trial: Trial, after_tick: int) -> int | None:
+    """Samples of the trial's program the controller still holds in its ring after
+    ``after_tick`` while RUNNING: played, but not in the recording (None: cannot tell).
+
+    The ring must be the one of the controller that played the trial (same pid): a
+    controller started since counts its ticks and programs anew."""
+    if client is None or trial.program_id is None or trial.controller_pid is None:
+        return None
+    if client.info.controller_pid != trial.controller_pid:
         return None
     names = client.channel_names
     ticks, rows, _ = client.read_since(after_tick)
     if ticks.size == 0:
         return 0
-    i_pid, i_state = names.index("program_id"), names.index("safety_state")
-    played = (rows[:, i_pid] == program_id) & (rows[:, i_state] == int(SafetyState.RUNNING))
-    first_tick = int(ticks[0])
-    if first_tick > after_tick + 1:  # the ring no longer reaches back to the recording's end
+    if int(ticks[0]) > after_tick + 1:  # the ring no longer reaches back to the recording's end
         return None
+    i_pid, i_state = names.index("program_id"), names.index("safety_state")
+    played = (rows[:, i_pid] == trial.program_id) & (rows[:, i_state] == int(SafetyState.RUNNING))
     return int(np.count_nonzero(played))
 
 
@@ -603,7 +626,16 @@ def recover(services: Any, *, client: LinkClient | None = None) -> list[str]:
     data_dir = Path(services.settings.data_dir)
     closed: list[str] = []
     with services.db.writer() as s:
-        rows = list(s.execute(select(Trial).where(Trial.status.in_(UNFINISHED))).scalars())
+        rows = list(
+            s.execute(
+                select(Trial)
+                .join(ClinicalSession, ClinicalSession.id == Trial.session_id)
+                .where(
+                    Trial.status.in_(UNFINISHED),
+                    ClinicalSession.station == services.settings.station,
+                )
+            ).scalars()
+        )
         for t in rows:
             before = _snapshot(t)
             file = data_dir / t.recording_path if t.recording_path else None
@@ -625,7 +657,7 @@ def recover(services: Any, *, client: LinkClient | None = None) -> list[str]:
                     detail = f"the recording cannot be read: {exc}"
                 t.recording_sha256 = sha256_file(file)
                 t.recording_bytes = file.stat().st_size
-            tail = _lost_from_ring(client, t.program_id, last_tick)
+            tail = _lost_from_ring(client, t, last_tick)
             t.samples_recorded = recorded
             t.lost_samples = None if tail is None else gaps + tail
             t.samples_played = None if tail is None else min(recorded + gaps + tail, t.n_samples)

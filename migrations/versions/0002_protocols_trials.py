@@ -77,6 +77,7 @@ def upgrade() -> None:
         sa.Column("n_samples", sa.Integer(), nullable=False),
         sa.Column("samples_played", sa.Integer(), nullable=True),
         sa.Column("program_id", sa.Integer(), nullable=True),
+        sa.Column("controller_pid", sa.Integer(), nullable=True),
         sa.Column("started_tick", sa.BigInteger(), nullable=True),
         sa.Column("ended_tick", sa.BigInteger(), nullable=True),
         sa.Column("recording_path", sa.String(255), nullable=False),

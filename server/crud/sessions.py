@@ -22,6 +22,7 @@ from server.db.models import (
     Fit,
     Patient,
     SessionEvent,
+    Trial,
     User,
     utcnow,
 )
@@ -208,8 +209,9 @@ def close_session(
     *, session: Session, key: bytes, actor: User, clinical: ClinicalSession, reason: str | None
 ) -> ClinicalSession:
     """Close a session. Without a complete doff checklist after the last don, a reason is
-    required (audited as ``session.close``)."""
+    required (audited as ``session.close``). Refused while a trial of the session runs."""
     require_open(clinical)
+    _refuse_if_trials(session, clinical, running_only=True, doing="closed")
     don = _latest_checklist(session, clinical, "don")
     doff = _latest_checklist(session, clinical, "doff")
     doffed = doff is not None and doff.completed_at is not None
@@ -243,10 +245,33 @@ def close_session(
     return clinical
 
 
+def _refuse_if_trials(
+    session: Session, clinical: ClinicalSession, *, running_only: bool, doing: str
+) -> None:
+    cond = Trial.session_id == clinical.id
+    if running_only:
+        cond = cond & Trial.status.in_(("starting", "running"))
+    n = session.execute(select(func.count()).select_from(Trial).where(cond)).scalar_one()
+    if n:
+        what = (
+            "a trial is running in it; abort or finish it first"
+            if running_only
+            else (
+                f"it has {n} trial(s) with recordings, which are kept; allowed: deleting a session "
+                "without trials"
+            )
+        )
+        raise ConflictError(f"session {clinical.id} cannot be {doing}: {what}")
+
+
 def delete_session(
     *, session: Session, key: bytes, actor: User, clinical: ClinicalSession, reason: str | None
 ) -> None:
-    """Delete a session with its fits, checklists and events (audited as ``session.delete``)."""
+    """Delete a session with its fits, checklists and events (audited as ``session.delete``).
+
+    A session with trials is refused: their recordings are measurement data (export the
+    session; it stays in the record)."""
+    _refuse_if_trials(session, clinical, running_only=False, doing="deleted")
     before = _snapshot(clinical)
     before["fits"] = session.execute(
         select(func.count()).select_from(Fit).where(Fit.session_id == clinical.id)

@@ -322,6 +322,7 @@ class Trial(Base):
     n_samples: Mapped[int] = mapped_column(Integer)
     samples_played: Mapped[int | None] = mapped_column(Integer)
     program_id: Mapped[int | None] = mapped_column(Integer)
+    controller_pid: Mapped[int | None] = mapped_column(Integer)
     started_tick: Mapped[int | None] = mapped_column(BigInteger)
     ended_tick: Mapped[int | None] = mapped_column(BigInteger)
     recording_path: Mapped[str] = mapped_column(String(255))

@@ -79,3 +79,19 @@ def test_a_killed_server_loses_under_a_second_and_the_next_one_carries_on(
     )
     assert t3["status"] == "completed" and t3["lost_samples"] == 0
     assert t3["run"] == 3
+
+
+def test_a_second_server_on_the_same_data_directory_is_refused(live: LiveServer) -> None:
+    import subprocess
+    import sys
+
+    from tests.server.live import ROOT, free_port
+
+    r = subprocess.run(
+        [sys.executable, "-m", "server", "serve", "--data-dir", str(live.data),
+         "--port", str(free_port()), "--station", live.station],
+        cwd=ROOT, env=live.env, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "another server (pid" in r.stderr and "one server per data directory" in r.stderr
+    assert live.status()["alive"]  # the first one and its controller carry on

@@ -196,6 +196,30 @@ def test_a_trial_plays_is_recorded_completely_and_locks_its_protocol(live: Api) 
     assert "trial_started" in kinds and "trial_completed" in kinds
 
 
+def test_a_session_cannot_be_closed_during_a_trial_nor_deleted_with_trials(live: Api) -> None:
+    s = _ready_session(live)
+    long = copy.deepcopy(PRBS)
+    long["name"] = "long prbs"
+    long["blocks"][0] |= {"periods": 10}
+    tid = _start(live, s["id"], _protocol(live, long)["id"]).json()["id"]
+    r = live.client.post(
+        f"/api/v1/sessions/{s['id']}/close",
+        json={"reason": "end of the day"},
+        headers=live.as_role("operator"),
+    )
+    assert r.status_code == 409 and "a trial is running" in r.json()["detail"]
+    live.client.post(
+        f"/api/v1/trials/{tid}/abort", json={"reason": "stop"}, headers=live.as_role("operator")
+    )
+    _finish(live, tid)
+    r = live.client.delete(
+        f"/api/v1/sessions/{s['id']}?reason=mistake", headers=live.as_role("clinician")
+    )
+    assert r.status_code == 409 and "trial(s) with recordings" in r.json()["detail"]
+    got = live.client.get(f"/api/v1/sessions/{s['id']}", headers=live.as_role("viewer"))
+    assert got.status_code == 200 and got.json()["status"] == "open"
+
+
 def test_abort_stops_the_trial_and_keeps_its_reason(live: Api) -> None:
     s = _ready_session(live)
     long = copy.deepcopy(PRBS)
@@ -255,10 +279,12 @@ def test_a_safety_trip_ends_the_trial_is_stored_and_blocks_the_next(live: Api) -
     p = _protocol(live, long)
     tid = _start(live, s["id"], p["id"]).json()["id"]
     _wait(
-        lambda: live.client.get(
-            f"/api/v1/trials/{tid}/progress", headers=live.as_role("viewer")
-        ).json()["percent"]
-        > 5,
+        lambda: (
+            live.client.get(
+                f"/api/v1/trials/{tid}/progress", headers=live.as_role("viewer")
+            ).json()["percent"]
+            > 5
+        ),
         what="5 %",
     )
     r = live.client.post("/api/v1/status/estop", headers=live.as_role("viewer"))
@@ -337,6 +363,7 @@ def test_recovery_closes_a_trial_left_running_and_counts_what_was_lost(live: Api
                 events=[],
                 n_samples=60_000,
                 program_id=int(client.newest()[1][names.index("program_id")]),
+                controller_pid=client.info.controller_pid,
                 started_tick=tick0,
                 recording_path=rel,
                 recording_complete=False,
