@@ -47,24 +47,9 @@ sys.path.insert(0, str(ROOT))
 
 from controller.link import LinkClient  # noqa: E402
 from server.station import timing_of  # noqa: E402
+from tests.server.live import FIT, PATIENT  # noqa: E402
 
 __all__ = ["main"]
-
-PATIENT: dict[str, Any] = {
-    "birth_year": 1960,
-    "sex": "female",
-    "body_mass_kg": 70.0,
-    "height_m": 1.7,
-    "affected_side": "left",
-    "diagnosis": "ischaemic stroke",
-}
-FIT: dict[str, Any] = {
-    "upper_arm_length_mm": 300,
-    "forearm_length_mm": 240,
-    "upper_arm_circumference_mm": 100,
-    "forearm_circumference_mm": 80,
-    "weight_support_fraction": 0.5,
-}
 
 
 def _free_port() -> int:

@@ -471,32 +471,7 @@ class TrialManager:
                 if file.exists():
                     t.recording_sha256 = sha256_file(file)
                     t.recording_bytes = file.stat().st_size
-                audit.append(
-                    session=s,
-                    key=svc.audit_key,
-                    user=None,
-                    action=f"trial.{result.status}",
-                    target_type="trial",
-                    target_id=t.id,
-                    before=before,
-                    after=_snapshot(t),
-                    reason=result.reason,
-                )
-                clinical = s.get(ClinicalSession, t.session_id)
-                if clinical is not None:
-                    add_event(
-                        session=s,
-                        clinical=clinical,
-                        kind=f"trial_{result.status}",
-                        user=None,
-                        detail={
-                            "trial_id": t.id,
-                            "run": t.run,
-                            "reason": result.reason,
-                            "faults": list(result.faults),
-                            "lost_samples": t.lost_samples,
-                        },
-                    )
+                _record_end(s, svc.audit_key, t, before, faults=list(result.faults))
                 s.commit()
         except Exception:
             logger.exception("could not store the outcome of trial %s", trial_id)
@@ -581,6 +556,38 @@ class TrialManager:
         with contextlib.suppress(Exception):
             a.runner.stop("the server is shutting down")
         a.runner.wait(timeout_s)
+
+
+def _record_end(
+    s: Session, key: bytes, t: Trial, before: dict[str, Any], *, faults: list[str]
+) -> None:
+    """Audit the end of a trial (``trial.<status>``) and note it in its session."""
+    audit.append(
+        session=s,
+        key=key,
+        user=None,
+        action=f"trial.{t.status}",
+        target_type="trial",
+        target_id=t.id,
+        before=before,
+        after=_snapshot(t),
+        reason=t.reason,
+    )
+    clinical = s.get(ClinicalSession, t.session_id)
+    if clinical is not None:
+        add_event(
+            session=s,
+            clinical=clinical,
+            kind=f"trial_{t.status}",
+            user=None,
+            detail={
+                "trial_id": t.id,
+                "run": t.run,
+                "reason": t.reason,
+                "faults": faults,
+                "lost_samples": t.lost_samples,
+            },
+        )
 
 
 def recorded_progress(t: Trial, safety_state: str | None) -> TrialProgress:
@@ -671,31 +678,7 @@ def recover(services: Any, *, client: LinkClient | None = None) -> list[str]:
             )
             t.reason = f"the server stopped during the trial; {detail}; {lost}"
             t.ended_at = utcnow()
-            audit.append(
-                session=s,
-                key=services.audit_key,
-                user=None,
-                action="trial.interrupted",
-                target_type="trial",
-                target_id=t.id,
-                before=before,
-                after=_snapshot(t),
-                reason=t.reason,
-            )
-            clinical = s.get(ClinicalSession, t.session_id)
-            if clinical is not None:
-                add_event(
-                    session=s,
-                    clinical=clinical,
-                    kind="trial_interrupted",
-                    user=None,
-                    detail={
-                        "trial_id": t.id,
-                        "run": t.run,
-                        "reason": t.reason,
-                        "lost_samples": t.lost_samples,
-                    },
-                )
+            _record_end(s, services.audit_key, t, before, faults=[])
             closed.append(t.id)
         s.commit()
     return closed

@@ -122,10 +122,17 @@ def _snapshot(p: Protocol) -> dict[str, Any]:
     }
 
 
-def create_protocol(
-    *, session: Session, key: bytes, actor: User, body: ProtocolBody, builtin: bool = False
+def _store_new(
+    session: Session,
+    key: bytes,
+    actor: User | None,
+    body: ProtocolBody,
+    *,
+    builtin: bool,
+    action: str,
+    before: dict[str, Any] | None = None,
 ) -> Protocol:
-    """Store a new protocol (version 1, or the next version of an existing name)."""
+    """Store ``body`` as the next version of its name (checked first) and audit it."""
     c = _checked(body)
     p = Protocol(
         name=body.name,
@@ -145,12 +152,18 @@ def create_protocol(
         session=session,
         key=key,
         user=actor,
-        action="protocol.create",
+        action=action,
         target_type="protocol",
         target_id=p.id,
+        before=before,
         after=_snapshot(p),
     )
     return p
+
+
+def create_protocol(*, session: Session, key: bytes, actor: User, body: ProtocolBody) -> Protocol:
+    """Store a new protocol (version 1, or the next version of an existing name)."""
+    return _store_new(session, key, actor, body, builtin=False, action="protocol.create")
 
 
 def update_protocol(
@@ -167,33 +180,18 @@ def update_protocol(
             f"name {body.name!r} differs from the protocol's {protocol.name!r}; allowed: the "
             "same name (create a new protocol for a new name)",
         )
-    c = _checked(body)
     if protocol.locked:
-        new = Protocol(
-            name=protocol.name,
-            version=_next_version(session, protocol.name),
-            description=body.description,
-            kind=c.kind or "torque",
-            body=body.model_dump(mode="json"),
-            duration_s=_duration(c),
+        new = _store_new(
+            session,
+            key,
+            actor,
+            body,
             builtin=False,
-            locked=False,
-            created_at=utcnow(),
-            created_by=actor.id,
-        )
-        session.add(new)
-        session.flush()
-        audit.append(
-            session=session,
-            key=key,
-            user=actor,
             action="protocol.new_version",
-            target_type="protocol",
-            target_id=new.id,
             before=_snapshot(protocol),
-            after=_snapshot(new),
         )
         return new, True
+    c = _checked(body)
     before = _snapshot(protocol)
     protocol.description = body.description
     protocol.kind = c.kind or "torque"
@@ -230,30 +228,13 @@ def seed_builtins(*, session: Session, key: bytes) -> int:
         ).first()
         if exists:
             continue
-        pb = ProtocolBody.model_validate(body)
-        c = _checked(pb)
-        p = Protocol(
-            name=pb.name,
-            version=_next_version(session, pb.name),
-            description=pb.description,
-            kind=c.kind or "torque",
-            body=pb.model_dump(mode="json"),
-            duration_s=_duration(c),
+        _store_new(
+            session,
+            key,
+            None,
+            ProtocolBody.model_validate(body),
             builtin=True,
-            locked=True,
-            created_at=utcnow(),
-            created_by=None,
-        )
-        session.add(p)
-        session.flush()
-        audit.append(
-            session=session,
-            key=key,
-            user=None,
             action="protocol.builtin",
-            target_type="protocol",
-            target_id=p.id,
-            after=_snapshot(p),
         )
         added += 1
     return added
