@@ -94,6 +94,27 @@ class RingReader(threading.Thread):
         vals = np.concatenate(blocks) if blocks else np.empty((0, self.client.n_channels))
         return timing_of(self.client.channel_names, vals, self.lost.get(phase, 0), phase)
 
+    def bursts(self, phase: str) -> str:
+        """How the missed ticks of ``phase`` cluster: runs of consecutive late ticks (a run is
+        one stall of the controller), the longest, and the worst lateness."""
+        blocks = self.blocks.get(phase, [])
+        if not blocks:
+            return "no samples"
+        vals = np.concatenate(blocks)
+        names = self.client.channel_names
+        if "lateness_us" not in names:
+            return "no lateness channel"
+        late = vals[:, names.index("lateness_us")]
+        missed = late > 1000.0
+        if not missed.any():
+            return "no stalls"
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], missed.astype(int), [0]])))
+        runs = edges[1::2] - edges[0::2]
+        return (
+            f"{runs.size} stall(s), longest {int(runs.max())} ticks, worst lateness "
+            f"{late.max() / 1000.0:.1f} ms"
+        )
+
     def stop(self) -> None:
         self._halt.set()
         self.join(timeout=2.0)
@@ -359,7 +380,10 @@ def main(argv: list[str] | None = None) -> int:
             idle, load = reader.timing("idle"), reader.timing("load")
             for name, t in (("idle", idle), ("load", load)):
                 p99 = "n/a" if t.late_p99_us is None else f"{t.late_p99_us:.0f} us"
-                print(f"controller missed deadlines, {name}: {_fmt_rate(t)}; lateness p99 {p99}")
+                print(
+                    f"controller missed deadlines, {name}: {_fmt_rate(t)}; lateness p99 {p99}; "
+                    f"{reader.bursts(name)}"
+                )
             if idle.missed_rate is not None and load.missed_rate is not None:
                 ratio = (
                     (load.missed_rate / idle.missed_rate)

@@ -121,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         loaded, lat, errors, codes = _run_trial(srv, sid, proto["id"], reader, "load", load)
         reader.stop()
         tq, tl = reader.timing("quiet"), reader.timing("load")
+        bursts = {name: reader.bursts(name) for name in ("quiet", "load")}
     finally:
         if reader is not None:
             reader.client.detach()
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, t in (("quiet", tq), ("load", tl)):
         rate = "n/a" if t.missed_rate is None else f"{100 * t.missed_rate:.4f} %"
         print(f"controller missed deadlines during the {name} trial: {t.missed} of {t.samples} "
-              f"ticks = {rate}")  # fmt: skip
+              f"ticks = {rate}; {bursts[name]}")  # fmt: skip
     if tq.missed_rate is not None and tl.missed_rate is not None:
         if tq.missed_rate:
             ratio = tl.missed_rate / tq.missed_rate

@@ -1386,6 +1386,16 @@ class LinkClient(_Segment):
             v.server_beat[1] = time.monotonic_ns()
             v.server_beat[0] = int(v.server_beat[0]) + 1
 
+    def server_heartbeat_age_s(self) -> float:
+        """Seconds since the last server beat (by any client of this station); inf if never.
+
+        What the controller's watchdog compares with ``heartbeat_timeout_s`` (diagnostics and
+        benchmarks; the controller reads it on its own side)."""
+        v = self._require_open()
+        if int(v.server_beat[0]) == 0:
+            return math.inf
+        return (time.monotonic_ns() - int(v.server_beat[1])) * 1e-9
+
     def controller_heartbeat_age_s(self) -> float:
         """Seconds since the controller's last beat; inf if it never beat."""
         v = self._require_open()

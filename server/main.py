@@ -85,11 +85,14 @@ def create_app(
         if svc.supervisor is not None:
             svc.supervisor.start()
             _keep_off_the_controllers_cpu()
+        if svc.trials is not None:
+            svc.dry_runner.warm()  # after the affinity: the worker keeps off the controller too
         try:
             yield
         finally:
             if svc.trials is not None:
                 svc.trials.shutdown()
+            svc.dry_runner.close()
             if svc.supervisor is not None:
                 svc.supervisor.stop()
             if svc.monitor is not None:

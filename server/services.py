@@ -29,7 +29,7 @@ from server.db.migrate import upgrade
 from server.db.models import ClinicalSession, SessionEvent, utcnow
 from server.domain import audit
 from server.domain.audit import audit_key
-from server.dryruns import DryRunCache
+from server.dryruns import DryRunCache, DryRunner
 from server.station import StationMonitor
 from server.supervisor import ControllerSupervisor
 from server.trial_manager import TrialManager, recover
@@ -92,6 +92,7 @@ class AppServices:
     supervisor: ControllerSupervisor | None = None
     trials: TrialManager | None = None
     dry_runs: DryRunCache = field(default_factory=DryRunCache)
+    dry_runner: DryRunner = field(default_factory=DryRunner)
     server_lock: int | None = None  # fd of <data dir>/server.lock while this process serves
     auth_cache: AuthCache = field(default_factory=AuthCache)
     started_monotonic: float = field(default_factory=time.monotonic)

@@ -252,7 +252,7 @@ class TrialManager:
             key = (protocol_id, fit_row.id, 0)
             report = svc.dry_runs.get(key)
             if report is None:
-                report = dry_run_for(protocol, fit_row, patient, seed=0)
+                report = dry_run_for(protocol, fit_row, patient, seed=0, runner=svc.dry_runner)
                 svc.dry_runs.put(key, report)
             if report.trip is not None:
                 refuse(

@@ -5,7 +5,6 @@ and runs the next trial on it."""
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,6 +19,30 @@ def live(tmp_path: Path) -> Iterator[LiveServer]:
     srv = LiveServer(tmp_path).start()
     yield srv
     srv.stop()
+
+
+def _children(pid: int) -> list[tuple[int, str]]:
+    """(pid, command line) of the processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == pid:
+            out.append((int(d.name), cmd))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
 
 
 def _recording(srv: LiveServer, sid: str, tid: str) -> Path:
@@ -40,14 +63,20 @@ def test_a_killed_server_loses_under_a_second_and_the_next_one_carries_on(
     )
     assert done["status"] == "completed" and done["lost_samples"] == 0
     second = live.post(f"/sessions/{sid}/trials", json={"protocol_id": long["id"]})
-    wait_for(
-        lambda: live.api().get(f"/trials/{second['id']}/progress").json()["percent"] > 30,
-        30.0,
-        "30 % of the second trial",
-    )
+    try:
+        wait_for(
+            lambda: live.api().get(f"/trials/{second['id']}/progress").json()["percent"] > 30,
+            30.0,
+            "30 % of the second trial",
+        )
+    except TimeoutError:
+        raise AssertionError(live.api().get(f"/trials/{second['id']}").json()) from None
     controller_pid = live.status()["pid"]
+    assert live.proc is not None
+    workers = [pid for pid, cmd in _children(live.proc.pid) if "spawn_main" in cmd]
+    assert workers, "the server runs its dry-runs in a worker process"
     live.kill()
-    time.sleep(0.5)
+    wait_for(lambda: not any(_alive(w) for w in workers), 5.0, "the dry-run worker to go")
     live.start()
     st = live.status()
     assert st["pid"] == controller_pid, "the new server must adopt the surviving controller"

@@ -164,6 +164,6 @@ def dry_run_protocol(
     clinical = sessions_crud.get_session(session=session, session_id=str(body.session_id))
     fit = _fit_of(session, clinical)
     patient = session.get(Patient, clinical.patient_id)
-    report = dry_run_for(p, fit, patient, seed=body.seed)
+    report = dry_run_for(p, fit, patient, seed=body.seed, runner=services.dry_runner)
     services.dry_runs.put((p.id, fit.id, body.seed), report)
     return report_public(report)
