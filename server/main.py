@@ -8,6 +8,7 @@ unless told not to, the supervised controller child process.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 from collections.abc import AsyncIterator, Sequence
@@ -87,6 +88,11 @@ def create_app(
             _keep_off_the_controllers_cpu()
         if svc.trials is not None:
             svc.dry_runner.warm()  # after the affinity: the worker keeps off the controller too
+        # Everything imported and built so far (~260k objects: FastAPI, SQLAlchemy, pinocchio,
+        # numba) lives as long as the process. Out of the collector's sight, a full collection
+        # takes microseconds instead of ~50 ms, a pause that would hold up the station
+        # monitor's heartbeat (the controller's watchdog allows 100 ms).
+        gc.freeze()
         try:
             yield
         finally:
