@@ -69,9 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         srv.stop()
     ok = True
+    finished_ok = True
     finished = [r for r in rows if r["status"] == "completed"]
     cut = [r for r in rows if r["status"] == "interrupted"]
     other = [r for r in rows if r["status"] not in ("completed", "interrupted")]
+    ok &= not other  # a trip or failure while the server was alive is not what this measures
     for r in finished:
         path = srv.data / "recordings" / r["session_id"] / f"{r['id']}.arrows"
         good = (
@@ -80,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             and sha256_file(path) == r["recording_sha256"]
         )
         ok &= bool(good)
+        finished_ok &= bool(good)
         if not good:
             print(f"finished trial {r['run']} NOT complete/checksummed: {r}")
     lost: list[int] = []
@@ -97,9 +100,11 @@ def main(argv: list[str] | None = None) -> int:
             lost.append(int(n_lost))
         else:
             print(f"interrupted trial {r['run']}: lost samples unknown ({r['reason']})")
+    for r in other:
+        print(f"trial {r['run']}: {r['status']}: {r['reason']} (faults {r['faults']})")
     print(
         f"{len(rows)} trials: {len(finished)} finished (complete, checksummed: "
-        f"{'all' if ok else 'NOT all'}), {len(cut)} interrupted, {len(other)} other "
+        f"{'all' if finished_ok else 'NOT all'}), {len(cut)} interrupted, {len(other)} other "
         f"{[r['status'] for r in other]}"
     )
     if lost:

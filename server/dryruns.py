@@ -16,6 +16,7 @@ protocol is checked in the server; the worker compiles and simulates.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing
 import os
@@ -93,6 +94,9 @@ def _init_worker(parent_pid: int) -> None:
             time.sleep(0.5)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    # Below the server: on a busy CPU the server's threads (the heartbeat) come first.
+    with contextlib.suppress(OSError):
+        os.nice(10)
 
 
 def _ready() -> bool:

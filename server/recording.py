@@ -192,6 +192,11 @@ class TrialRecorder:
             self._schema,
             options=ipc.IpcWriteOptions(compression="zstd"),
         )
+        # The schema reaches the OS now (Arrow writes it with the first batch, so an empty one
+        # goes first): a recorder killed before its first samples leaves an empty but readable
+        # stream, not an empty file.
+        self._writer.write_batch(pa.RecordBatch.from_pylist([], schema=self._schema))
+        self._file.flush()
 
     # -- running ------------------------------------------------------------------------
     def start(self) -> TrialRecorder:

@@ -81,7 +81,7 @@ def wait_for(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
 class LiveServer:
     """``limpact serve`` in ``work`` (see the module docstring)."""
 
-    def __init__(self, work: Path, *, station: str | None = None, realtime: bool = False) -> None:
+    def __init__(self, work: Path, *, station: str | None = None, realtime: bool = True) -> None:
         self.work = Path(work)
         self.data = self.work / "data"
         self.station = station or f"live{secrets.token_hex(4)}"
@@ -115,7 +115,7 @@ class LiveServer:
             sys.executable, "-m", "server", "serve", "--data-dir", str(self.data),
             "--port", str(self.port), "--station", self.station,
         ]  # fmt: skip
-        if not self.realtime:
+        if not self.realtime:  # as in production unless asked: SCHED_FIFO, pinned, mlockall
             cmd += [
                 "--controller-command",
                 "{python} -m controller.cli controller --station {station} --backend {backend} "

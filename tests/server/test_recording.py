@@ -127,6 +127,25 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(
     proc.join(30)
 
 
+def test_a_recorder_killed_before_its_first_batch_leaves_an_empty_readable_stream(
+    tmp_path: Path,
+) -> None:
+    class Silent:
+        channel_names = tuple(NAMES)
+
+        def read_since(self, tick: int):
+            return np.empty(0, dtype=np.int64), np.empty((0, len(NAMES))), 0
+
+    path = tmp_path / "early.arrows"
+    rec = TrialRecorder(Silent(), path, "early")  # never started, never stopped: as if killed
+    # what a kill -9 leaves is what the OS has: the file as it is on disk now
+    copy = tmp_path / "copy.arrows"
+    copy.write_bytes(path.read_bytes())
+    r = read_recording(copy)
+    assert r.n_samples == 0 and r.metadata["trial_id"] == "early"
+    rec.stop()
+
+
 def _fake_recording(tmp_path: Path, n: int = 2500) -> Path:
     class Source:
         channel_names = tuple(NAMES)
