@@ -23,7 +23,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
@@ -123,9 +123,9 @@ class DryRunner:
                 )
             return self._pool
 
-    def warm(self) -> None:
-        """Start the worker now (its imports take a second or two)."""
-        self._executor().submit(_ready)
+    def warm(self) -> Future[bool]:
+        """Start the worker now (its imports take a second or two); done when it is ready."""
+        return self._executor().submit(_ready)
 
     def run(
         self,

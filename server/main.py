@@ -11,6 +11,7 @@ from __future__ import annotations
 import gc
 import logging
 import os
+import sys
 from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 
@@ -93,6 +94,9 @@ def create_app(
         # takes microseconds instead of ~50 ms, a pause that would hold up the station
         # monitor's heartbeat (the controller's watchdog allows 100 ms).
         gc.freeze()
+        # Hand the interpreter lock over every 2 ms (default 5): the heartbeat thread, raised
+        # in priority, then waits at most that long behind a busy request.
+        sys.setswitchinterval(0.002)
         try:
             yield
         finally:

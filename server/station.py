@@ -40,6 +40,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -220,6 +221,28 @@ def timing_of(
     )
 
 
+#: SCHED_FIFO priority of the monitor thread (below the controller's own).
+MONITOR_FIFO_PRIORITY = 10
+
+
+def _raise_thread_priority() -> str:
+    """Run the calling thread (the heartbeat's) before the server's other work: SCHED_FIFO at
+    a low priority, else nice -10, else as it is. When it wakes it then gets the CPU at once
+    and the interpreter lock within one switch interval, however busy the server's CPU is (a
+    starved heartbeat trips the controller's 100 ms watchdog). Returns what was granted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(MONITOR_FIFO_PRIORITY))
+        granted = f"SCHED_FIFO {MONITOR_FIFO_PRIORITY}"
+    except (AttributeError, OSError, PermissionError):
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -10)
+            granted = "nice -10"
+        except (AttributeError, OSError, PermissionError):
+            granted = "none (default priority)"
+    logger.info("station monitor thread priority: %s", granted)
+    return granted
+
+
 class StationMonitor:
     """Heartbeat, telemetry figures and commands of one station (see the module doc)."""
 
@@ -322,6 +345,7 @@ class StationMonitor:
         self._newest_tick: int | None = None
 
     def _run(self) -> None:
+        _raise_thread_priority()
         next_read = 0.0
         next_attach = 0.0
         while not self._stop.is_set():

@@ -60,6 +60,27 @@ def prbs_protocol(name: str, seconds: float, amplitude_nm: float = 3.0) -> dict[
     }
 
 
+def stretch_protocol(name: str, seconds: float) -> dict[str, Any]:
+    """An elbow ramp-and-hold position protocol of about ``seconds``: it starts with the move
+    from wherever the arm is to its start pose, so back-to-back trials keep the arm in range."""
+    rep_s = 2 * 20.0 / 60.0 + 0.5 + 0.5
+    return {
+        "name": name,
+        "blocks": [
+            {
+                "kind": "ramp_and_hold",
+                "joints": ["q4"],
+                "amplitude_deg": 20.0,
+                "velocity_deg_s": 60.0,
+                "hold_s": 0.5,
+                "rest_after_s": 0.5,
+                "repetitions": max(1, round((seconds - 1.0) / rep_s)),
+            }
+        ],
+        "start_pose_deg": [20.0, 20.0, 0.0, 80.0],
+    }
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -133,7 +154,21 @@ class LiveServer:
             base_url=self.base, headers={"Authorization": f"Bearer {token}"}, timeout=30.0
         )
         wait_for(lambda: self.status()["alive"], timeout_s, "the controller")
+        self.settle()
         return self
+
+    def settle(self, timeout_s: float = 15.0) -> None:
+        """Wait until the server's start-up work (its dry-run worker's imports) is done: its
+        CPU use over 0.5 s below 20 % of a core. An operator checks the patient before the
+        first trial anyway; on a VM a saturated core also makes the hypervisor take time from
+        the controller's core."""
+        assert self.proc is not None
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            c0 = _cpu_s(self.proc.pid)
+            time.sleep(0.5)
+            if _cpu_s(self.proc.pid) - c0 < 0.1:
+                return
 
     def status(self) -> dict[str, Any]:
         assert self.client is not None
@@ -197,6 +232,28 @@ class LiveServer:
             self.post(f"/sessions/{sid}/checklists/{cl['id']}/steps/{step['key']}/confirm",
                       json={})  # fmt: skip
         return sid
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (Linux /proc)."""
+    kids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    kids.append(int(d.name))
+    return kids
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system) of ``pid`` and its children, s."""
+    tck = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for p in [pid, *_children(pid)]:
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / tck
+    return total
 
 
 def _holder(station: str) -> int | None:

@@ -49,6 +49,9 @@ def live(settings: Settings) -> Iterator[Api]:
             lambda: client.get("/api/v1/status", headers=v).json()["controller"]["alive"],
             what="the controller",
         )
+        # the dry-run worker's start-up saturates a core for a second or two; let it finish
+        # before the first trial (on a VM a busy core also slows the controller's)
+        assert api.services.dry_runner.warm().result(timeout=60)
         yield api
     app.state.services.db.close()
 
