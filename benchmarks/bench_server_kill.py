@@ -133,7 +133,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"interrupted trial {r['run']}: lost samples unknown ({r['reason']})")
     for r in finished + other:
         if r["status"] != "completed":
-            print(f"trial {r['run']}: {r['status']}: {r['reason']} (faults {r['faults']})")
+            trip = r.get("trip") or {}
+            print(
+                f"trial {r['run']}: {r['status']}: {r['reason']} (faults {r['faults']}; at "
+                f"{trip.get('time_s', float('nan')):.2f} s of {r['duration_s']:.2f} s)"
+            )
     print(
         f"{len(rows)} trials: {len(finished)} finished "
         f"({sum(r['status'] == 'completed' for r in finished)} completed; complete, checksummed: "

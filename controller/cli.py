@@ -238,6 +238,13 @@ def _add_runtime_parsers(sub: Any) -> None:
     p.add_argument("--spin-us", type=float, default=None, help="spin before each deadline, us")
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: the last)")
     p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO etc.")
+    p.add_argument(
+        "--sim-overrun-streak",
+        type=int,
+        default=None,
+        metavar="N",
+        help="late ticks in a row that trip, simulated backend only (default 20)",
+    )
     p.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="print the final report as JSON")
 
@@ -270,6 +277,8 @@ def _runtime_options(args: argparse.Namespace, station: str, **extra: Any) -> An
         kwargs["spin_us"] = args.spin_us
     if args.cpu is not None:
         kwargs["cpu"] = args.cpu
+    if getattr(args, "sim_overrun_streak", None) is not None:
+        kwargs["sim_overrun_streak"] = args.sim_overrun_streak
     return RuntimeOptions(**kwargs)
 
 

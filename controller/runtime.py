@@ -229,6 +229,11 @@ class RuntimeOptions:
         Seconds of per-tick timing kept for the percentiles (10 s; 1-3600 s).
     start_pose_rad : tuple of 4 float
         Initial pose of the simulated arm, rad, inside the device range of motion.
+    sim_overrun_streak : int, optional
+        The safety layer's ``overrun_streak`` (consecutive late ticks that trip) for the
+        simulated backend only (1-1000; default the safety layer's 20). The simulated plant
+        waits for a stalled loop, so a stall endangers nobody there; tests of the trial flow on
+        a noisy shared VM raise it. Refused with the DAQ backend: a real arm does not wait.
     """
 
     station: str
@@ -241,9 +246,18 @@ class RuntimeOptions:
     cpu: int | None = None
     stats_window_s: float = 10.0
     start_pose_rad: tuple[float, ...] = SIM_START_POSE_RAD
+    sim_overrun_streak: int | None = None
 
     def __post_init__(self) -> None:
         check_station(self.station)
+        if self.sim_overrun_streak is not None:
+            if self.backend != "sim":
+                raise ValueError(
+                    f"sim_overrun_streak {self.sim_overrun_streak!r} is not allowed with backend "
+                    f"{self.backend!r}; allowed only with the simulated backend (a real arm does "
+                    "not wait for a stalled loop)"
+                )
+            check_int_range("sim_overrun_streak", self.sim_overrun_streak, 1, 1000)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r} is unknown; allowed: {', '.join(BACKENDS)}")
         if self.backend == "daq" and self.daq_config is None:
@@ -318,7 +332,7 @@ class RunReport:
 
 
 # ---------------------------------------------------------------------------------- builders
-def build_station() -> Station:
+def build_station(overrun_streak: int | None = None) -> Station:
     """The station of the controller process: the runner's controller, default limits.
 
     The controller's gravity model uses the default arm lengths (0.30 m, 0.22 m) and the
@@ -327,7 +341,9 @@ def build_station() -> Station:
     """
     model = ExoModel(_UPPER_ARM_M, _FOREARM_M)
     controller = Controller(model, default_design(), TABLE_IV_GAINS)
-    return Station(controller, SafetyLimits())
+    if overrun_streak is None:
+        return Station(controller, SafetyLimits())
+    return Station(controller, SafetyLimits(overrun_streak=overrun_streak))
 
 
 def _build_backend(options: RuntimeOptions) -> Backend:
@@ -423,7 +439,7 @@ class ControllerProcess:
         proc: ControllerProcess | None = None
         try:
             backend = _build_backend(options)
-            station = build_station()
+            station = build_station(options.sim_overrun_streak)
             proc = cls(options, link, backend, station)
             # Tick 0 is published but not beaten: the controller heartbeat (which clients take
             # for "the loop runs") starts with the loop.

@@ -897,3 +897,15 @@ def test_the_tick_keeps_no_new_gc_tracked_objects(in_process: ControllerProcess)
         proc._tick_unpaced(beat=True)
     gc.collect()
     assert len(gc.get_objects()) - before <= 10
+
+
+def test_the_sim_overrun_streak_is_for_the_simulated_backend_only() -> None:
+    from controller.runtime import RuntimeOptions, build_station
+
+    with pytest.raises(ValueError, match="allowed only with the simulated backend"):
+        RuntimeOptions(station="t1", backend="daq", daq_config="x.toml", sim_overrun_streak=100)
+    with pytest.raises(ValueError, match="1 <= sim_overrun_streak <= 1000"):
+        RuntimeOptions(station="t1", sim_overrun_streak=0)
+    assert RuntimeOptions(station="t1", sim_overrun_streak=500).sim_overrun_streak == 500
+    assert build_station(500).safety.limits.overrun_streak == 500
+    assert build_station().safety.limits.overrun_streak == 20

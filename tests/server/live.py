@@ -102,7 +102,14 @@ def wait_for(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
 class LiveServer:
     """``limpact serve`` in ``work`` (see the module docstring)."""
 
-    def __init__(self, work: Path, *, station: str | None = None, realtime: bool = True) -> None:
+    def __init__(
+        self,
+        work: Path,
+        *,
+        station: str | None = None,
+        realtime: bool = True,
+        overrun_streak: int | None = None,
+    ) -> None:
         self.work = Path(work)
         self.data = self.work / "data"
         self.station = station or f"live{secrets.token_hex(4)}"
@@ -110,6 +117,7 @@ class LiveServer:
         self.base = f"http://127.0.0.1:{self.port}/api/v1"
         self.password = secrets.token_urlsafe(15)
         self.realtime = realtime
+        self.overrun_streak = overrun_streak  # the sim controller's (None: the default, 20)
         (self.work / "pw").write_text(self.password + "\n")
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("LIMPACT_")}
         self.proc: subprocess.Popen[bytes] | None = None
@@ -136,11 +144,16 @@ class LiveServer:
             sys.executable, "-m", "server", "serve", "--data-dir", str(self.data),
             "--port", str(self.port), "--station", self.station,
         ]  # fmt: skip
+        extra = []
         if not self.realtime:  # as in production unless asked: SCHED_FIFO, pinned, mlockall
+            extra.append("--no-realtime")
+        if self.overrun_streak is not None:
+            extra += ["--sim-overrun-streak", str(self.overrun_streak)]
+        if extra:
             cmd += [
                 "--controller-command",
                 "{python} -m controller.cli controller --station {station} --backend {backend} "
-                "--no-realtime",
+                + " ".join(extra),
             ]
         self._log = open(self.work / "server.log", "ab")  # noqa: SIM115 - closed in stop/kill
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=self._log,

@@ -16,7 +16,9 @@ from tests.server.live import LiveServer, prbs_protocol, wait_for
 
 @pytest.fixture
 def live(tmp_path: Path) -> Iterator[LiveServer]:
-    srv = LiveServer(tmp_path).start()
+    # the VM steals ~20 ms from a core now and then: this test is about recording and
+    # recovery, not the loop's timing (benchmarks/bench_server_kill.py keeps the default)
+    srv = LiveServer(tmp_path, overrun_streak=1000).start()
     yield srv
     srv.stop()
 

@@ -24,7 +24,9 @@ POSE = (0.35, 0.35, 0.0, 1.0)
 
 
 class Station:
-    """A real `limpact controller` process, a client and a heartbeat thread."""
+    """A real `limpact controller` process (real-time: SCHED_FIFO, pinned, mlockall, as in
+    production; without them this VM stalled an unlocked process for up to 216 ms now and then
+    while it touches new memory), a client and a heartbeat thread."""
 
     def __init__(self, name: str) -> None:
         self.name = name
@@ -36,7 +38,10 @@ class Station:
                 "controller",
                 "--station",
                 name,
-                "--no-realtime",
+                # this VM steals ~20 ms from a core now and then: these tests are about the
+                # trial flow, not the loop's timing (the sim's plant waits for a stall)
+                "--sim-overrun-streak",
+                "1000",
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,

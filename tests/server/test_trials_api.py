@@ -40,7 +40,9 @@ def _wait(cond: Any, timeout_s: float = 30.0, what: str = "condition") -> Any:
 
 @pytest.fixture
 def live(settings: Settings) -> Iterator[Api]:
-    cmd = [*default_controller_command(settings), "--no-realtime"]
+    # real-time as `limpact serve` runs it; the VM steals ~20 ms from a core now and then, and
+    # these tests are about the trial flow, not the loop's timing (the sim waits for a stall)
+    cmd = [*default_controller_command(settings), "--sim-overrun-streak", "1000"]
     app = create_app(settings, migrate=False, controller_command=cmd)
     with TestClient(app) as client:
         api = Api(client=client, services=app.state.services)
