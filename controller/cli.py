@@ -245,6 +245,13 @@ def _add_runtime_parsers(sub: Any) -> None:
         metavar="N",
         help="late ticks in a row that trip, simulated backend only (default 20)",
     )
+    p.add_argument(
+        "--sim-heartbeat-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="server heartbeat timeout, s, simulated backend only (default 0.1; at most 1)",
+    )
     p.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="print the final report as JSON")
 
@@ -254,6 +261,13 @@ def _add_runtime_parsers(sub: Any) -> None:
     p.add_argument("--spin-us", type=float, default=None, help="spin before each deadline, us")
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: the last)")
     p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO etc.")
+    p.add_argument(
+        "--sim-overrun-streak",
+        type=int,
+        default=None,
+        metavar="N",
+        help="late ticks in a row that trip (default 20)",
+    )
     p.add_argument("--json", action="store_true")
 
 
@@ -279,6 +293,8 @@ def _runtime_options(args: argparse.Namespace, station: str, **extra: Any) -> An
         kwargs["cpu"] = args.cpu
     if getattr(args, "sim_overrun_streak", None) is not None:
         kwargs["sim_overrun_streak"] = args.sim_overrun_streak
+    if getattr(args, "sim_heartbeat_timeout", None) is not None:
+        kwargs["sim_heartbeat_timeout_s"] = args.sim_heartbeat_timeout
     return RuntimeOptions(**kwargs)
 
 

@@ -59,7 +59,7 @@ import math
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import FrameType
 from typing import Any, cast
@@ -247,9 +247,17 @@ class RuntimeOptions:
     stats_window_s: float = 10.0
     start_pose_rad: tuple[float, ...] = SIM_START_POSE_RAD
     sim_overrun_streak: int | None = None
+    sim_heartbeat_timeout_s: float | None = None
 
     def __post_init__(self) -> None:
         check_station(self.station)
+        if self.sim_heartbeat_timeout_s is not None:
+            if self.backend != "sim":
+                raise ValueError(
+                    f"sim_heartbeat_timeout_s {self.sim_heartbeat_timeout_s!r} is not allowed "
+                    f"with backend {self.backend!r}; allowed only with the simulated backend"
+                )
+            check_positive("sim_heartbeat_timeout_s", self.sim_heartbeat_timeout_s, "s", hi=1.0)
         if self.sim_overrun_streak is not None:
             if self.backend != "sim":
                 raise ValueError(
@@ -332,7 +340,9 @@ class RunReport:
 
 
 # ---------------------------------------------------------------------------------- builders
-def build_station(overrun_streak: int | None = None) -> Station:
+def build_station(
+    overrun_streak: int | None = None, heartbeat_timeout_s: float | None = None
+) -> Station:
     """The station of the controller process: the runner's controller, default limits.
 
     The controller's gravity model uses the default arm lengths (0.30 m, 0.22 m) and the
@@ -341,9 +351,12 @@ def build_station(overrun_streak: int | None = None) -> Station:
     """
     model = ExoModel(_UPPER_ARM_M, _FOREARM_M)
     controller = Controller(model, default_design(), TABLE_IV_GAINS)
-    if overrun_streak is None:
-        return Station(controller, SafetyLimits())
-    return Station(controller, SafetyLimits(overrun_streak=overrun_streak))
+    limits = SafetyLimits()
+    if overrun_streak is not None:
+        limits = replace(limits, overrun_streak=overrun_streak)
+    if heartbeat_timeout_s is not None:
+        limits = replace(limits, heartbeat_timeout_s=float(heartbeat_timeout_s))
+    return Station(controller, limits)
 
 
 def _build_backend(options: RuntimeOptions) -> Backend:
@@ -439,7 +452,7 @@ class ControllerProcess:
         proc: ControllerProcess | None = None
         try:
             backend = _build_backend(options)
-            station = build_station(options.sim_overrun_streak)
+            station = build_station(options.sim_overrun_streak, options.sim_heartbeat_timeout_s)
             proc = cls(options, link, backend, station)
             # Tick 0 is published but not beaten: the controller heartbeat (which clients take
             # for "the loop runs") starts with the loop.

@@ -663,7 +663,10 @@ DAQ_STATION = f"{PREFIX}-daq"
 IMPORTS_STATION = f"{PREFIX}-imports"
 _ONE_SHOT = {
     "imports": [sys.executable, "-c", _IMPORT_CHECK, IMPORTS_STATION, ",".join(FORBIDDEN), *SPIN],
-    "doctor-json": _cli("doctor", "--seconds", "2", "--json", *SPIN),
+    # the one-shots run side by side: a stall of this VM must not trip the report's run
+    "doctor-json": _cli(
+        "doctor", "--seconds", "2", "--json", "--sim-overrun-streak", "1000", *SPIN
+    ),
     "daq": _cli(
         "controller",
         *("--backend", "daq", "--station", DAQ_STATION),
@@ -909,3 +912,11 @@ def test_the_sim_overrun_streak_is_for_the_simulated_backend_only() -> None:
     assert RuntimeOptions(station="t1", sim_overrun_streak=500).sim_overrun_streak == 500
     assert build_station(500).safety.limits.overrun_streak == 500
     assert build_station().safety.limits.overrun_streak == 20
+    with pytest.raises(ValueError, match="allowed only with the simulated backend"):
+        RuntimeOptions(
+            station="t1", backend="daq", daq_config="x.toml", sim_heartbeat_timeout_s=0.5
+        )
+    with pytest.raises(ValueError, match="sim_heartbeat_timeout_s"):
+        RuntimeOptions(station="t1", sim_heartbeat_timeout_s=2.0)
+    assert build_station(None, 0.5).safety.limits.heartbeat_timeout_s == 0.5
+    assert build_station().safety.limits.heartbeat_timeout_s == 0.1

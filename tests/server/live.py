@@ -109,6 +109,7 @@ class LiveServer:
         station: str | None = None,
         realtime: bool = True,
         overrun_streak: int | None = None,
+        heartbeat_timeout_s: float | None = None,
     ) -> None:
         self.work = Path(work)
         self.data = self.work / "data"
@@ -118,6 +119,7 @@ class LiveServer:
         self.password = secrets.token_urlsafe(15)
         self.realtime = realtime
         self.overrun_streak = overrun_streak  # the sim controller's (None: the default, 20)
+        self.heartbeat_timeout_s = heartbeat_timeout_s  # likewise (None: the default, 0.1 s)
         (self.work / "pw").write_text(self.password + "\n")
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("LIMPACT_")}
         self.proc: subprocess.Popen[bytes] | None = None
@@ -149,6 +151,8 @@ class LiveServer:
             extra.append("--no-realtime")
         if self.overrun_streak is not None:
             extra += ["--sim-overrun-streak", str(self.overrun_streak)]
+        if self.heartbeat_timeout_s is not None:
+            extra += ["--sim-heartbeat-timeout", str(self.heartbeat_timeout_s)]
         if extra:
             cmd += [
                 "--controller-command",

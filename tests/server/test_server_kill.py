@@ -18,7 +18,9 @@ from tests.server.live import LiveServer, prbs_protocol, wait_for
 def live(tmp_path: Path) -> Iterator[LiveServer]:
     # the VM steals ~20 ms from a core now and then: this test is about recording and
     # recovery, not the loop's timing (benchmarks/bench_server_kill.py keeps the default)
-    srv = LiveServer(tmp_path, overrun_streak=1000).start()
+    # (0.3 s of heartbeat: the kill still trips it, and 0.5 s of unflushed batch + 0.3 s
+    # stays under the 1 s of loss this test allows)
+    srv = LiveServer(tmp_path, overrun_streak=1000, heartbeat_timeout_s=0.3).start()
     yield srv
     srv.stop()
 

@@ -42,6 +42,8 @@ class Station:
                 # trial flow, not the loop's timing (the sim's plant waits for a stall)
                 "--sim-overrun-streak",
                 "1000",
+                "--sim-heartbeat-timeout",  # this test's heartbeat is a thread of pytest
+                "1.0",
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,

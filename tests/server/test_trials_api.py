@@ -42,7 +42,14 @@ def _wait(cond: Any, timeout_s: float = 30.0, what: str = "condition") -> Any:
 def live(settings: Settings) -> Iterator[Api]:
     # real-time as `limpact serve` runs it; the VM steals ~20 ms from a core now and then, and
     # these tests are about the trial flow, not the loop's timing (the sim waits for a stall)
-    cmd = [*default_controller_command(settings), "--sim-overrun-streak", "1000"]
+    # (and the server's heartbeat comes from a thread of this pytest process)
+    cmd = [
+        *default_controller_command(settings),
+        "--sim-overrun-streak",
+        "1000",
+        "--sim-heartbeat-timeout",
+        "1.0",
+    ]
     app = create_app(settings, migrate=False, controller_command=cmd)
     with TestClient(app) as client:
         api = Api(client=client, services=app.state.services)
@@ -301,7 +308,9 @@ def test_a_safety_trip_ends_the_trial_is_stored_and_blocks_the_next(live: Api) -
     assert 0 < t["samples_played"] < t["n_samples"] and t["lost_samples"] == 0
     assert "trial.tripped" in live.audit_actions()
     again = _start(live, s["id"], _protocol(live, PRBS | {"name": "after trip"})["id"])
-    assert again.status_code == 409 and "fault latched" in again.json()["detail"]
+    # the readiness check or the runner's own (whichever sees the latched state first)
+    assert again.status_code == 409
+    assert any(k in again.json()["detail"] for k in ("fault latched", "ESTOP (ESTOP)"))
     _reset(live)
 
 
