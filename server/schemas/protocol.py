@@ -12,7 +12,7 @@ import datetime as dt
 import uuid
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints
 
 from server.schemas.common import NO_CONTROL_CHARS, Text
 
@@ -60,6 +60,7 @@ class BlockIn(BaseModel):
 
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,  # no booleans for numbers, no strings for booleans
         json_schema_extra={
             "examples": [
                 {
@@ -132,7 +133,9 @@ _EXAMPLE_BODY: dict[str, Any] = {
 class ProtocolBody(BaseModel):
     """A protocol as written: a name, blocks, the start pose (position protocols), the order."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_EXAMPLE_BODY]})
+    model_config = ConfigDict(
+        extra="forbid", strict=True, json_schema_extra={"examples": [_EXAMPLE_BODY]}
+    )
 
     name: ProtocolName
     description: Text = ""
@@ -198,7 +201,7 @@ class DryRunRequest(BaseModel):
     )
 
     session_id: uuid.UUID
-    seed: int = Field(default=0, ge=0, le=2**31 - 1, description="sensor-noise seed")
+    seed: StrictInt = Field(default=0, ge=0, le=2**31 - 1, description="sensor-noise seed")
 
 
 class DryRunJoint(BaseModel):

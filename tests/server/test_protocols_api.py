@@ -234,3 +234,16 @@ def test_a_dry_run_needs_a_fit(api: Api) -> None:
         headers=api.as_role("operator"),
     )
     assert r.status_code == 409 and "no fit" in r.json()["detail"]
+
+
+def test_booleans_are_not_numbers_and_validate_is_not_a_protocol_id(api: Api) -> None:
+    before = _count(api)
+    r = _post(api, PRBS | {"seed": False})
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "body.seed"
+    bad = copy.deepcopy(PRBS)
+    bad["blocks"][0]["periods"] = True
+    assert _post(api, bad).status_code == 422
+    assert _count(api) == before
+    h = api.as_role("operator")
+    assert api.client.put("/api/v1/protocols/validate", json=PRBS, headers=h).status_code == 405
+    assert api.client.get("/api/v1/protocols/validate", headers=h).status_code == 405

@@ -89,7 +89,7 @@ def _fit_of(session: SessionDep, clinical: ClinicalSession) -> Fit:
 @router.post(
     "/validate",
     response_model=ValidationPublic,
-    responses=responses(NOT_FOUND, _INVALID),
+    responses=responses(NOT_FOUND, CONFLICT, _INVALID),
     summary="Check a protocol against the device, or a session's patient limits",
 )
 def validate_protocol(
@@ -117,14 +117,14 @@ def validate_protocol(
 
 
 @router.get(
-    "/{protocol_id}", response_model=ProtocolPublic, responses=NOT_FOUND, summary="One version"
+    "/{protocol_id:uuid}", response_model=ProtocolPublic, responses=NOT_FOUND, summary="One version"
 )
 def get_protocol(protocol_id: uuid.UUID, session: SessionDep, _: ViewerUser) -> ProtocolPublic:
     return crud.protocol_public(crud.get_protocol(session=session, protocol_id=str(protocol_id)))
 
 
 @router.put(
-    "/{protocol_id}",
+    "/{protocol_id:uuid}",
     response_model=ProtocolPublic,
     responses=responses(NOT_FOUND, _INVALID, {201: {"description": "stored as a new version"}}),
     summary="Edit a version (in place if it has never run, else as a new version: 201)",
@@ -148,7 +148,7 @@ def update_protocol(
 
 
 @router.post(
-    "/{protocol_id}/dry-run",
+    "/{protocol_id:uuid}/dry-run",
     response_model=DryRunPublic,
     responses=responses(NOT_FOUND, CONFLICT, _INVALID),
     summary="Play the protocol in the simulator with a session's patient arm, fit and limits",
