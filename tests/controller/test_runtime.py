@@ -369,8 +369,11 @@ def _trip_delay_s(station: str, trip_sample: np.ndarray) -> float:
 def controllers() -> Iterator[dict[str, Running]]:
     """Three controllers started together (their start-ups overlap): the shared one and two
     that the tests end (SIGTERM, kill -9)."""
+    # The shared one's tests are not about the overrun streak: a stall of this VM (20-65 ms
+    # seen) must not trip it under them (the trip itself is tested in test_safety.py).
+    extra = {"main": ("--sim-overrun-streak", "1000"), "term": (), "kill": ()}
     running = {
-        tag: Running(f"{PREFIX}-{tag}", _spawn_controller(f"{PREFIX}-{tag}"))
+        tag: Running(f"{PREFIX}-{tag}", _spawn_controller(f"{PREFIX}-{tag}", *extra[tag]))
         for tag in ("main", "term", "kill")
     }
     yield running
@@ -416,7 +419,7 @@ def server_children() -> Iterator[list[subprocess.Popen[str]]]:
 # ------------------------------------------------------------------------------ tests
 def test_ticks_advance_at_1_khz_with_timing_in_every_sample(client: LinkClient) -> None:
     tick0, t0 = client.controller_tick, time.monotonic()
-    time.sleep(1.0)
+    time.sleep(3.0)  # long enough that one stall of this VM (65 ms seen) stays inside 5 %
     tick1, t1 = client.controller_tick, time.monotonic()
     rate_hz = (tick1 - tick0) / (t1 - t0)
     assert 950.0 <= rate_hz <= 1050.0
