@@ -16,7 +16,12 @@ export LIMPACT_DATA_DIR="$WORK/data"
 export LIMPACT_STATION="ex$$"
 unset LIMPACT_DATABASE_URL
 $PY -m server user add researcher --role clinician --password-file "$WORK/pw" >/dev/null
-$PY -m server serve --port "$PORT" >"$WORK/server.log" 2>&1 &
+# The controller as `limpact serve` starts it (real-time, sim backend), but with the two
+# simulated-backend-only allowances of the trial-flow tests: this shared VM stalls a core for
+# 20 ms and more now and then, which would trip the example's trial (docs/runtime.md).
+$PY -m server serve --port "$PORT" --controller-command \
+    "{python} -m controller.cli controller --station {station} --backend {backend} --sim-overrun-streak 1000 --sim-heartbeat-timeout 1.0" \
+    >"$WORK/server.log" 2>&1 &
 SERVER=$!
 export LIMPACT_URL="http://127.0.0.1:$PORT"
 export LIMPACT_USER=researcher

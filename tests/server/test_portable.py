@@ -335,10 +335,10 @@ def test_round_trip_copies_every_row_and_every_recording_byte(
 
 @pytest.fixture
 def other_kind(db_url: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Database]:
-    """An empty database of the other kind (SQLite for a PostgreSQL source, and back)."""
-    if not PG_URL:
-        pytest.skip("needs LIMPACT_TEST_POSTGRES_URL")
-    if db_url.startswith("sqlite"):
+    """An empty database of the other kind (SQLite for a PostgreSQL source, and back); where
+    no PostgreSQL is configured (the README's test command alone), a second SQLite file: the
+    archive still has to move between two databases (.ci/run configures PostgreSQL)."""
+    if db_url.startswith("sqlite") and PG_URL:
         url: str = request.getfixturevalue("postgres_target_base")
         _empty_postgres(url)
     else:
