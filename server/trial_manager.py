@@ -131,8 +131,17 @@ class TrialManager:
     def data_dir(self) -> Path:
         return Path(self.services.settings.data_dir)
 
-    def _refuse(self, *, actor: User, session_id: str, protocol_id: str, reason: str) -> NoReturn:
-        """Audit a refused start (in its own transaction) and raise the matching error."""
+    def _record_refusal(
+        self,
+        *,
+        actor: User,
+        session_id: str,
+        protocol_id: str,
+        reason: str,
+        detail: dict[str, Any] | None = None,
+    ) -> None:
+        """Audit a refused start as ``trial.refused`` and note it in the session (in a
+        transaction of its own)."""
         with self.services.db.writer() as s:
             audit.append(
                 session=s,
@@ -151,9 +160,15 @@ class TrialManager:
                     clinical=clinical,
                     kind="trial_refused",
                     user=actor,
-                    detail={"protocol_id": protocol_id, "reason": reason},
+                    detail={"protocol_id": protocol_id, "reason": reason, **(detail or {})},
                 )
             s.commit()
+
+    def _refuse(self, *, actor: User, session_id: str, protocol_id: str, reason: str) -> NoReturn:
+        """Record a refused start and raise the matching error (409)."""
+        self._record_refusal(
+            actor=actor, session_id=session_id, protocol_id=protocol_id, reason=reason
+        )
         raise ConflictError(reason)
 
     def _controller_view(self) -> Any:
@@ -219,32 +234,14 @@ class TrialManager:
         limits = session_limits(fit_result)
         checked = check(body, limits)
         if not checked.valid or checked.protocol is None:
-            with svc.db.writer() as s:
-                audit.append(
-                    session=s,
-                    key=svc.audit_key,
-                    user=actor,
-                    action="trial.refused",
-                    target_type="session",
-                    target_id=session_id,
-                    after={"protocol_id": protocol_id},
-                    reason="the protocol breaks the patient's limits: "
-                    + "; ".join(f"{p.field}: {p.message}" for p in checked.problems[:5]),
-                )
-                row = s.get(ClinicalSession, session_id)
-                if row is not None:
-                    add_event(
-                        session=s,
-                        clinical=row,
-                        kind="trial_refused",
-                        user=actor,
-                        detail={
-                            "protocol_id": protocol_id,
-                            "reason": "the protocol breaks the patient's limits",
-                            "problems": [p.as_dict() for p in checked.problems[:20]],
-                        },
-                    )
-                s.commit()
+            self._record_refusal(
+                actor=actor,
+                session_id=session_id,
+                protocol_id=protocol_id,
+                reason="the protocol breaks the patient's limits: "
+                + "; ".join(f"{p.field}: {p.message}" for p in checked.problems[:5]),
+                detail={"problems": [p.as_dict() for p in checked.problems[:20]]},
+            )
             raise ProtocolInvalidError(checked.problems, prefix=("protocol", "body"))
         # 4. the dry-run on the patient's arm must not predict a trip (the operator's own
         #    dry-run of this version with this fit is reused)
@@ -271,18 +268,12 @@ class TrialManager:
                 program = compile_protocol(checked.protocol, limits, current_pose_rad=pose)
             except ProtocolError as exc:  # the move from the current pose makes it too long
                 problems = translate(exc.problems, body)
-                with svc.db.writer() as s:
-                    audit.append(
-                        session=s,
-                        key=svc.audit_key,
-                        user=actor,
-                        action="trial.refused",
-                        target_type="session",
-                        target_id=session_id,
-                        after={"protocol_id": protocol_id},
-                        reason=problems[0].message,
-                    )
-                    s.commit()
+                self._record_refusal(
+                    actor=actor,
+                    session_id=session_id,
+                    protocol_id=protocol_id,
+                    reason=problems[0].message,
+                )
                 raise ProtocolInvalidError(problems, prefix=("protocol", "body")) from None
             trial = self._insert(
                 session_id, protocol_id, actor, program, limits, client.info.controller_pid
