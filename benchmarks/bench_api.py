@@ -45,7 +45,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from controller.link import LinkClient  # noqa: E402
+from controller.link import LinkClient, station_holder_pid  # noqa: E402
 from server.station import timing_of  # noqa: E402
 from tests.server.live import FIT, PATIENT  # noqa: E402
 
@@ -69,50 +69,103 @@ def _real_controller_exists() -> bool:
 
 
 class RingReader(threading.Thread):
-    """Reads every sample of the station's ring and files it under the current phase."""
+    """Reads every sample of the station's ring and files it under the phase it belongs to.
+
+    Setting :attr:`phase` marks the next tick the controller will publish as the first of the
+    new phase, so samples are filed by tick, not by when the reader happened to copy them.
+    """
 
     def __init__(self, station: str) -> None:
         super().__init__(daemon=True)
         self.client = LinkClient.attach(station, timeout_s=30.0)
-        self.phase = "warmup"
-        self.blocks: dict[str, list[np.ndarray]] = {}
-        self.lost: dict[str, int] = {}
+        self._ticks: list[np.ndarray] = []
+        self._vals: list[np.ndarray] = []
+        self._lost: list[tuple[int, int]] = []  # (newest tick when noticed, samples lost)
+        self._marks: list[tuple[int, str]] = []  # (first tick, phase), in order
+        self._lock = threading.Lock()
         self._halt = threading.Event()
+        newest = self.client.newest()
+        self._after = newest[0] if newest is not None else -1  # read everything after this
+        self.phase = "warmup"
+
+    @property
+    def phase(self) -> str:
+        return self._marks[-1][1]
+
+    @phase.setter
+    def phase(self, name: str) -> None:
+        newest = self.client.newest()
+        first = newest[0] + 1 if newest is not None else 0
+        with self._lock:
+            self._marks.append((first, name))
 
     def run(self) -> None:
-        last = self.client.newest()
-        tick = last[0] if last is not None else -1
+        tick = self._after
         while not self._halt.wait(0.05):
             ticks, vals, lost = self.client.read_since(tick)
-            if ticks.size:
-                tick = int(ticks[-1])
-                self.blocks.setdefault(self.phase, []).append(vals)
-            self.lost[self.phase] = self.lost.get(self.phase, 0) + lost
+            with self._lock:
+                if ticks.size:
+                    tick = int(ticks[-1])
+                    self._ticks.append(ticks)
+                    self._vals.append(vals)
+                if lost:
+                    self._lost.append((tick, lost))
+
+    def segments(self) -> list[tuple[str, np.ndarray, int]]:
+        """Each phase segment in order: (phase, its samples' values, samples lost in it)."""
+        with self._lock:
+            ticks = np.concatenate(self._ticks) if self._ticks else np.empty(0, np.int64)
+            vals = (
+                np.concatenate(self._vals) if self._vals else np.empty((0, self.client.n_channels))
+            )
+            marks, lost = list(self._marks), list(self._lost)
+        out = []
+        for i, (first, name) in enumerate(marks):
+            end = marks[i + 1][0] if i + 1 < len(marks) else np.iinfo(np.int64).max
+            sel = (ticks >= first) & (ticks < end)
+            n_lost = sum(k for t, k in lost if first <= t < end)
+            out.append((name, vals[sel], n_lost))
+        return out
+
+    def _of_phase(self, phase: str) -> list[tuple[np.ndarray, int]]:
+        """The segments of ``phase``: named ``phase`` or ``phase-<block>``."""
+        return [
+            (v, k)
+            for name, v, k in self.segments()
+            if name == phase or name.startswith(phase + "-")
+        ]
 
     def timing(self, phase: str) -> Any:
-        blocks = self.blocks.get(phase, [])
-        vals = np.concatenate(blocks) if blocks else np.empty((0, self.client.n_channels))
-        return timing_of(self.client.channel_names, vals, self.lost.get(phase, 0), phase)
+        """The server's timing figures over every sample of ``phase`` (all its segments)."""
+        segs = self._of_phase(phase)
+        vals = (
+            np.concatenate([v for v, _ in segs]) if segs else np.empty((0, self.client.n_channels))
+        )
+        return timing_of(self.client.channel_names, vals, sum(k for _, k in segs), phase)
 
     def bursts(self, phase: str) -> str:
         """How the missed ticks of ``phase`` cluster: runs of consecutive late ticks (a run is
         one stall of the controller), the longest, and the worst lateness."""
-        blocks = self.blocks.get(phase, [])
-        if not blocks:
+        segs = [v for v, _ in self._of_phase(phase) if v.size]
+        if not segs:
             return "no samples"
-        vals = np.concatenate(blocks)
         names = self.client.channel_names
         if "lateness_us" not in names:
             return "no lateness channel"
-        late = vals[:, names.index("lateness_us")]
-        missed = late > 1000.0
-        if not missed.any():
+        runs: list[np.ndarray] = []
+        worst = 0.0
+        for vals in segs:
+            late = vals[:, names.index("lateness_us")]
+            missed = (late > 1000.0).astype(int)
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], missed, [0]])))
+            runs.append(edges[1::2] - edges[0::2])
+            worst = max(worst, float(late.max()))
+        all_runs = np.concatenate(runs)
+        if not all_runs.size:
             return "no stalls"
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], missed.astype(int), [0]])))
-        runs = edges[1::2] - edges[0::2]
         return (
-            f"{runs.size} stall(s), longest {int(runs.max())} ticks, worst lateness "
-            f"{late.max() / 1000.0:.1f} ms"
+            f"{all_runs.size} stall(s), longest {int(all_runs.max())} ticks, worst lateness "
+            f"{worst / 1000.0:.1f} ms"
         )
 
     def stop(self) -> None:
@@ -229,22 +282,106 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _rt_thread(pid: int) -> int | None:
+    """The thread of ``pid`` that runs under SCHED_FIFO or SCHED_RR (the controller's loop)."""
+    with contextlib.suppress(OSError):
+        for task in sorted(Path(f"/proc/{pid}/task").iterdir()):
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+                if int(fields[38]) in (1, 2):  # field 41 of stat: the scheduling policy
+                    return int(task.name)
+    return None
+
+
+class GuestProbe:
+    """What the guest kernel did to the controller: how long its real-time thread waited
+    runnable for the CPU (``run_delay`` of schedstat), its involuntary context switches, and
+    the interrupts and softirqs its CPU served. A stall the guest did not cause (the
+    hypervisor descheduling the virtual CPU) shows in none of them."""
+
+    def __init__(self, pid: int | None, tid: int | None, cpu: int) -> None:
+        self.pid, self.tid, self.cpu = pid, tid, cpu
+
+    def snapshot(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        if self.pid is not None and self.tid is not None:
+            task = Path(f"/proc/{self.pid}/task/{self.tid}")
+            with contextlib.suppress(OSError, ValueError, IndexError):
+                out["run_delay_ns"] = int((task / "schedstat").read_text().split()[1])
+                for line in (task / "status").read_text().splitlines():
+                    if line.startswith("nonvoluntary_ctxt_switches:"):
+                        out["preemptions"] = int(line.split()[1])
+        out["interrupts"] = self._column("/proc/interrupts")
+        out["softirqs"] = self._column("/proc/softirqs")
+        return out
+
+    def _column(self, path: str) -> int:
+        """Sum of this CPU's column of /proc/interrupts or /proc/softirqs."""
+        total = 0
+        with contextlib.suppress(OSError):
+            lines = Path(path).read_text().splitlines()
+            n_cpus = len(lines[0].split())
+            for line in lines[1:]:
+                cells = line.split()[1 : 1 + n_cpus]
+                if len(cells) > self.cpu and cells[self.cpu].isdigit():
+                    total += int(cells[self.cpu])
+        return total
+
+
 def _fmt_rate(t: Any) -> str:
     if t.missed_rate is None:
         return "n/a (the controller publishes no timing channel)"
     return f"{t.missed} of {t.samples} ticks = {100 * t.missed_rate:.4f} %"
 
 
+def _ratio(load_missed: float, load_ticks: float, idle_missed: float, idle_ticks: float) -> float:
+    """Missed-deadline rate under load over the rate without it (inf when only load missed)."""
+    load_rate = load_missed / load_ticks if load_ticks else 0.0
+    idle_rate = idle_missed / idle_ticks if idle_ticks else 0.0
+    if idle_rate:
+        return load_rate / idle_rate
+    return float("inf") if load_rate else 1.0
+
+
+def ratio_interval(
+    idle: np.ndarray, load: np.ndarray, *, draws: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
+    """95 % bootstrap interval of the load/idle missed-deadline ratio over the block pairs.
+
+    ``idle`` and ``load`` are (pairs, 2) arrays of (missed, ticks) per block; pairs are
+    resampled with replacement, so the interval shows how much the ratio owes to which blocks
+    the machine's own stalls happened to fall in.
+    """
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, idle.shape[0], size=(draws, idle.shape[0]))
+    im, it = idle[idx, 0].sum(axis=1), idle[idx, 1].sum(axis=1)
+    lm, lt = load[idx, 0].sum(axis=1), load[idx, 1].sum(axis=1)
+    ratios = np.array([_ratio(a, b, c, d) for a, b, c, d in zip(lm, lt, im, it, strict=True)])
+    return float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))
+
+
+def block_schedule(pairs: int) -> list[tuple[str, int]]:
+    """Idle and load blocks interleaved in pairs, the order alternating (idle-load, load-idle,
+    ...), so that a drift of the machine's background noise falls on both alike."""
+    out: list[tuple[str, int]] = []
+    for k in range(pairs):
+        out += [("idle", k), ("load", k)] if k % 2 == 0 else [("load", k), ("idle", k)]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark and print its figures."""
+    """Run the benchmark and print its figures; exit 1 when a target is missed."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seconds", type=float, default=60.0, help="load window, s (default 60)")
-    p.add_argument("--idle-seconds", type=float, default=20.0, help="window without load, s")
+    p.add_argument("--seconds", type=float, default=60.0, help="load time in all, s (default 60)")
     p.add_argument("--rate", type=float, default=200.0, help="requests per second (default 200)")
+    p.add_argument(
+        "--pairs", type=int, default=20, help="idle/load block pairs the time is split in (20)"
+    )
     p.add_argument("--controller", choices=["auto", "real", "fake"], default="auto")
     args = p.parse_args(argv)
-    if not (0 < args.seconds <= 3600 and 0 < args.idle_seconds <= 3600 and 0 < args.rate <= 5000):
-        p.error("--seconds and --idle-seconds must be in (0, 3600], --rate in (0, 5000]")
+    if not (0 < args.seconds <= 3600 and 0 < args.rate <= 5000 and 1 <= args.pairs <= 100):
+        p.error("--seconds must be in (0, 3600], --rate in (0, 5000], --pairs in 1..100")
+    block_s = args.seconds / args.pairs
 
     use_real = args.controller == "real" or (
         args.controller == "auto" and _real_controller_exists()
@@ -332,70 +469,117 @@ def main(argv: list[str] | None = None) -> int:
             else "fake controller (tests/server/fake_controller.py; no `limpact controller`)"
         )
         print(f"controller: {kind}; alive: {alive}")
+        cpus = sorted(os.sched_getaffinity(0))
+        ctl_pid = station_holder_pid(station) if alive else None
+        probe = GuestProbe(ctl_pid, _rt_thread(ctl_pid) if ctl_pid else None, cpus[-1])
         if alive:
             reader = RingReader(station)
             reader.start()
         time.sleep(2.0)
         # The load generator stands for clients on other machines: keep it off the CPU the
         # controller pins itself to (the last one), as the server keeps itself.
-        cpus = sorted(os.sched_getaffinity(0))
         if len(cpus) >= 2:
             os.sched_setaffinity(0, set(cpus[:-1]))
-        if reader:
-            reader.phase = "idle"
-        idle_cpu0 = _cpu_s(server.pid)
-        time.sleep(args.idle_seconds)
-        idle_cpu = (_cpu_s(server.pid) - idle_cpu0) / args.idle_seconds
-        if reader:
-            reader.phase = "load"
-        t0, server_cpu0, client_cpu0 = time.perf_counter(), _cpu_s(server.pid), time.process_time()
-        latencies, errors, codes = asyncio.run(
-            _load(port, headers["Authorization"], ids, args.rate, args.seconds)
+        schedule = block_schedule(args.pairs)
+        print(
+            f"{len(schedule)} blocks of {block_s:g} s, idle and load interleaved "
+            f"({', '.join(k for k, _ in schedule[:4])}, ...), {args.rate:g} req/s in load blocks"
         )
-        elapsed = time.perf_counter() - t0
-        server_cpu = _cpu_s(server.pid) - server_cpu0
-        client_cpu = time.process_time() - client_cpu0
+        latencies: list[float] = []
+        errors = 0
+        codes: dict[int, int] = {}
+        cpu_s = {"idle": 0.0, "load": 0.0}
+        guest: dict[str, dict[str, int]] = {"idle": {}, "load": {}}
+        client_cpu = 0.0
+        for kind_, k in schedule:
+            if reader:
+                reader.phase = f"{kind_}-{k}"
+            before, cpu0, ccpu0 = probe.snapshot(), _cpu_s(server.pid), time.process_time()
+            if kind_ == "load":
+                lat, err, got = asyncio.run(
+                    _load(port, headers["Authorization"], ids, args.rate, block_s)
+                )
+                latencies += lat
+                errors += err
+                for code, n in got.items():
+                    codes[code] = codes.get(code, 0) + n
+            else:
+                time.sleep(block_s)
+            cpu_s[kind_] += _cpu_s(server.pid) - cpu0
+            if kind_ == "load":
+                client_cpu += time.process_time() - ccpu0
+            after = probe.snapshot()
+            for key in after.keys() & before.keys():
+                guest[kind_][key] = guest[kind_].get(key, 0) + after[key] - before[key]
         if reader:
             reader.phase = "after"
+            time.sleep(0.2)
             reader.stop()
         lat_ms = np.asarray(latencies) * 1e3
-        print(
-            f"load: {len(latencies)} requests in {elapsed:.1f} s = "
-            f"{len(latencies) / elapsed:.1f} req/s (target {args.rate:g}); status codes "
-            f"{dict(sorted(codes.items()))}; errors {errors}"
-        )
-        print(
-            f"latency ms: p50 {np.percentile(lat_ms, 50):.2f}  "
-            f"p90 {np.percentile(lat_ms, 90):.2f}  p99 {np.percentile(lat_ms, 99):.2f}  "
-            f"max {lat_ms.max():.2f}  (target p99 <= 25)"
-        )
         n = max(1, len(latencies))
         print(
-            f"server CPU idle {100 * idle_cpu:.1f} % of a core; CPU per request: server "
-            f"{1e3 * server_cpu / n:.2f} ms, load generator "
+            f"load: {len(latencies)} requests in {args.seconds:g} s of load blocks = "
+            f"{len(latencies) / args.seconds:.1f} req/s (target {args.rate:g}); status codes "
+            f"{dict(sorted(codes.items()))}; errors {errors}"
+        )
+        p99 = float(np.percentile(lat_ms, 99)) if lat_ms.size else float("inf")
+        print(
+            f"latency ms: p50 {np.percentile(lat_ms, 50):.2f}  "
+            f"p90 {np.percentile(lat_ms, 90):.2f}  p99 {p99:.2f}  "
+            f"max {lat_ms.max():.2f}  (target p99 <= 25)"
+        )
+        print(
+            f"server CPU idle {100 * cpu_s['idle'] / args.seconds:.1f} % of a core; CPU per "
+            f"request: server {1e3 * cpu_s['load'] / n:.2f} ms, load generator "
             f"{1e3 * client_cpu / n:.2f} ms; load average {os.getloadavg()[0]:.1f} on "
             f"{os.cpu_count()} CPUs"
         )
+        ok = errors == 0 and p99 <= 25.0 and len(latencies) >= 0.99 * args.rate * args.seconds
         if reader:
-            idle, load = reader.timing("idle"), reader.timing("load")
-            for name, t in (("idle", idle), ("load", load)):
-                p99 = "n/a" if t.late_p99_us is None else f"{t.late_p99_us:.0f} us"
+            per_block: dict[str, list[tuple[int, int]]] = {"idle": [], "load": []}
+            for name, vals, lost in reader.segments():
+                kind_ = name.split("-")[0]
+                if kind_ in per_block:
+                    t = timing_of(reader.client.channel_names, vals, lost, name)
+                    per_block[kind_].append((t.missed or 0, t.samples))
+            idle_t, load_t = reader.timing("idle"), reader.timing("load")
+            for name, t in (("idle", idle_t), ("load", load_t)):
+                p99_late = "n/a" if t.late_p99_us is None else f"{t.late_p99_us:.0f} us"
+                blocks = " ".join(str(m) for m, _ in per_block[name])
                 print(
-                    f"controller missed deadlines, {name}: {_fmt_rate(t)}; lateness p99 {p99}; "
-                    f"{reader.bursts(name)}"
+                    f"controller missed deadlines, {name}: {_fmt_rate(t)}; lateness p99 "
+                    f"{p99_late}; {reader.bursts(name)}; per block: {blocks}"
                 )
-            if idle.missed_rate is not None and load.missed_rate is not None:
-                ratio = (
-                    (load.missed_rate / idle.missed_rate)
-                    if idle.missed_rate
-                    else float("inf")
-                    if load.missed_rate
-                    else 1.0
+            for name in ("idle", "load"):
+                g = guest[name]
+                print(
+                    f"guest kernel on the controller's CPU {probe.cpu}, {name}: its real-time "
+                    f"thread waited {g.get('run_delay_ns', 0) / 1e6:.3f} ms runnable, "
+                    f"{g.get('preemptions', 0)} involuntary switches; "
+                    f"{g.get('interrupts', 0) / args.seconds:.0f} interrupts/s, "
+                    f"{g.get('softirqs', 0) / args.seconds:.0f} softirqs/s"
                 )
-                print(f"missed-deadline rate ratio load/idle: {ratio:.2f}")
+            if idle_t.missed_rate is not None and load_t.missed_rate is not None:
+                idle_a = np.asarray(per_block["idle"], dtype=float)
+                load_a = np.asarray(per_block["load"], dtype=float)
+                ratio = _ratio(load_a[:, 0].sum(), load_a[:, 1].sum(),
+                               idle_a[:, 0].sum(), idle_a[:, 1].sum())  # fmt: skip
+                lo, hi = ratio_interval(idle_a, load_a)
+                if ratio <= 1.0:
+                    verdict = "met (no worse under load)"
+                elif lo <= 1.0:
+                    verdict = "higher under load in this run, but within the noise (1 is inside)"
+                else:
+                    verdict = "NOT MET (worse under load beyond the noise)"
+                    ok = False
+                print(
+                    f"missed-deadline rate ratio load/idle: {ratio:.2f} (95 % interval over the "
+                    f"{args.pairs} pairs {lo:.2f}-{hi:.2f}); target no worse: {verdict}"
+                )
         else:
             print("controller missed deadlines: not measured (no live controller)")
-        return 0
+        print("targets met" if ok else "TARGET MISSED")
+        return 0 if ok else 1
     finally:
         if reader is not None:
             with contextlib.suppress(Exception):

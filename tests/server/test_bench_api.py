@@ -1,0 +1,107 @@
+"""The API benchmark's own arithmetic: how it files samples into blocks, interleaves idle and
+load, and what its ratio and interval say. A benchmark that misfiles a stall or divides by zero
+would report a target met or missed on figures it never measured."""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.link import ControllerLink, segment_path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+
+from bench_api import RingReader, _ratio, block_schedule, ratio_interval
+
+CHANNELS = ("q1", "lateness_us")
+
+
+@pytest.fixture
+def link() -> Iterator[ControllerLink]:
+    station = f"b{os.getpid()}-{uuid.uuid4().hex[:10]}"
+    ctrl = ControllerLink.create(station, CHANNELS)
+    yield ctrl
+    ctrl.close()
+    path = segment_path(station)
+    if path.exists():
+        path.unlink()
+
+
+def _publish(ctrl: ControllerLink, ticks: range, late_us: float) -> None:
+    for t in ticks:
+        ctrl.publish(t, np.array([0.0, late_us]))
+
+
+def test_schedule_interleaves_pairs_and_alternates_their_order() -> None:
+    sched = block_schedule(5)
+    assert len(sched) == 10
+    for k in range(5):
+        pair = sched[2 * k : 2 * k + 2]
+        assert {kind for kind, _ in pair} == {"idle", "load"}
+        assert {n for _, n in pair} == {k}
+    firsts = [sched[2 * k][0] for k in range(5)]
+    assert firsts == ["idle", "load", "idle", "load", "idle"]
+
+
+def test_ratio_of_rates_and_its_edge_cases() -> None:
+    assert _ratio(20, 1000, 10, 1000) == pytest.approx(2.0)
+    assert _ratio(10, 2000, 10, 1000) == pytest.approx(0.5)  # rates, not counts
+    assert _ratio(0, 1000, 0, 1000) == 1.0
+    assert math.isinf(_ratio(3, 1000, 0, 1000))
+    assert _ratio(0, 1000, 5, 1000) == 0.0
+
+
+def test_interval_is_tight_when_every_pair_agrees_and_wide_when_one_pair_decides() -> None:
+    idle = np.array([[10.0, 1000.0]] * 8)
+    assert ratio_interval(idle, idle.copy()) == pytest.approx((1.0, 1.0))
+    twice = idle.copy()
+    twice[:, 0] *= 2
+    assert ratio_interval(idle, twice) == pytest.approx((2.0, 2.0))
+    # All the stalls of the load blocks fell in one block: the point ratio is 1.5, but the
+    # interval must show that it rests on a single pair.
+    idle = np.array([[4.0, 1000.0]] * 8)
+    load = np.array([[0.0, 1000.0]] * 7 + [[48.0, 1000.0]])
+    point = _ratio(load[:, 0].sum(), load[:, 1].sum(), idle[:, 0].sum(), idle[:, 1].sum())
+    lo, hi = ratio_interval(idle, load)
+    assert point == pytest.approx(1.5)
+    assert lo < 1.0 < point < hi
+
+
+def test_reader_files_samples_by_tick_into_the_phase_that_was_current(
+    link: ControllerLink,
+) -> None:
+    reader = RingReader(link.station)
+    try:
+        reader.start()
+        _publish(link, range(0, 100), 0.0)
+        reader.phase = "idle-0"
+        _publish(link, range(100, 300), 0.0)
+        reader.phase = "load-0"  # marks tick 300 as the first of the load block
+        _publish(link, range(300, 400), 5000.0)  # one stall: 100 late ticks in a row
+        _publish(link, range(400, 500), 0.0)
+        reader.phase = "idle-1"
+        _publish(link, range(500, 550), 2000.0)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            segs = reader.segments()
+            if sum(v.shape[0] for _, v, _ in segs) >= 550:
+                break
+            time.sleep(0.05)
+    finally:
+        reader.stop()
+        reader.client.detach()
+    names = [(name, v.shape[0]) for name, v, _ in reader.segments()]
+    assert names == [("warmup", 100), ("idle-0", 200), ("load-0", 200), ("idle-1", 50)]
+    idle, load = reader.timing("idle"), reader.timing("load")
+    assert (idle.samples, idle.missed) == (250, 50)
+    assert (load.samples, load.missed) == (200, 100)
+    assert reader.bursts("load") == "1 stall(s), longest 100 ticks, worst lateness 5.0 ms"
+    assert reader.bursts("idle").startswith("1 stall(s), longest 50 ticks")
