@@ -2,22 +2,28 @@
 
 Starts ``python -m server serve`` on loopback in a temporary data directory (SQLite), with the
 real controller (``limpact controller --backend sim``) when it exists, else the test suite's
-fake controller (it says which), creates an admin, seeds patients and sessions, then:
+fake controller (it says which), creates an admin, seeds patients and sessions, warms the
+server up (``--warmup-seconds`` of the load, not counted: the first request of each kind
+compiles its SQL), then runs ``--pairs`` pairs of blocks, idle and load, in the order
+idle-load, load-idle, idle-load, ... (ABBA, so that a drift of the machine's own noise falls
+on both alike), ``--seconds`` of load in all (default 60) and as much idle:
 
-1. an idle window (``--idle-seconds``, default 20): the controller's missed-deadline rate
-   without load;
-2. the load window (``--seconds``, default 60): ``--rate`` requests/s (default 200), open loop
-   (requests are sent on schedule whether or not earlier ones have answered), a mix of
-   status, patient, session, event, fit, audit and me reads; latency p50/p99/max, errors;
-   and the controller's missed-deadline rate during the load.
+- load blocks: ``--rate`` requests/s (default 200), open loop (requests are sent on schedule
+  whether or not earlier ones have answered), a mix of status, patient, session, event, fit,
+  audit and me reads; latency p50/p90/p99/max from when each request was due, errors;
+- both: the controller's missed deadlines, from every sample of the station's telemetry ring
+  (read directly through ``LinkClient`` and filed by tick), with the server's own rules
+  (server/station.py); the ratio load/idle with a bootstrap 95 % interval over the pairs;
+  what the guest kernel did to the controller's real-time thread (run delay, involuntary
+  switches, interrupts on its CPU).
 
-The missed-deadline figures come from the station's telemetry ring read directly through
-``LinkClient`` (every sample of both windows), with the server's own rules (server/station.py).
 The load generator keeps off the last CPU, where the controller pins itself (as the server
 does); it speaks HTTP/1.1 by hand over 32 keep-alive connections so that it costs little CPU.
-Traffic goes to 127.0.0.1 only; every loop is bounded in time.
+Traffic goes to 127.0.0.1 only; every loop is bounded in time. Exit code 1 when a target is
+missed (p99 <= 25 ms, 0 errors, the rate achieved, the ratio no worse beyond the noise).
 
-    .venv/bin/python benchmarks/bench_api.py [--seconds 60] [--rate 200] [--idle-seconds 20]
+    .venv/bin/python benchmarks/bench_api.py [--seconds 60] [--rate 200] [--pairs 20]
+        [--latency-csv FILE]
 """
 
 from __future__ import annotations
@@ -233,6 +239,7 @@ async def _load(
     rate: float,
     seconds: float,
     choices: Choices | None = None,
+    trail: list[tuple[float, float, str]] | None = None,
 ) -> tuple[list[float], int, dict[int, int]]:
     """Open-loop load: ``rate`` requests/s for ``seconds`` from ``choices`` (default the mix)."""
     choices = choices or read_mix(ids)
@@ -260,6 +267,8 @@ async def _load(
             pool.put_nowait(conn)
         # Latency from when the request was due (open loop: waiting for a connection counts).
         latencies.append(time.perf_counter() - due)
+        if trail is not None:
+            trail.append((due, latencies[-1], path))
 
     tasks = []
     start = time.perf_counter()
@@ -357,7 +366,10 @@ def ratio_interval(
     im, it = idle[idx, 0].sum(axis=1), idle[idx, 1].sum(axis=1)
     lm, lt = load[idx, 0].sum(axis=1), load[idx, 1].sum(axis=1)
     ratios = np.array([_ratio(a, b, c, d) for a, b, c, d in zip(lm, lt, im, it, strict=True)])
-    return float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))
+    # No interpolation between draws: a draw with misses under load only is inf, and inf - inf
+    # would make the bound NaN.
+    lo, hi = np.percentile(ratios, [2.5, 97.5], method="inverted_cdf")
+    return float(lo), float(hi)
 
 
 def block_schedule(pairs: int) -> list[tuple[str, int]]:
@@ -378,9 +390,22 @@ def main(argv: list[str] | None = None) -> int:
         "--pairs", type=int, default=20, help="idle/load block pairs the time is split in (20)"
     )
     p.add_argument("--controller", choices=["auto", "real", "fake"], default="auto")
+    p.add_argument(
+        "--warmup-seconds",
+        type=float,
+        default=2.0,
+        help="load before the blocks, not counted (default 2)",
+    )
+    p.add_argument(
+        "--latency-csv",
+        type=Path,
+        help="write every request (due time s, latency s, path) to this CSV file",
+    )
     args = p.parse_args(argv)
     if not (0 < args.seconds <= 3600 and 0 < args.rate <= 5000 and 1 <= args.pairs <= 100):
         p.error("--seconds must be in (0, 3600], --rate in (0, 5000], --pairs in 1..100")
+    if not 0 <= args.warmup_seconds <= 60:
+        p.error(f"--warmup-seconds {args.warmup_seconds:g} is out of range; allowed 0-60")
     block_s = args.seconds / args.pairs
 
     use_real = args.controller == "real" or (
@@ -491,13 +516,17 @@ def main(argv: list[str] | None = None) -> int:
         cpu_s = {"idle": 0.0, "load": 0.0}
         guest: dict[str, dict[str, int]] = {"idle": {}, "load": {}}
         client_cpu = 0.0
+        trail: list[tuple[float, float, str]] = []
+        if args.warmup_seconds > 0:
+            asyncio.run(_load(port, headers["Authorization"], ids, args.rate, args.warmup_seconds))
+        t_start = time.perf_counter()
         for kind_, k in schedule:
             if reader:
                 reader.phase = f"{kind_}-{k}"
             before, cpu0, ccpu0 = probe.snapshot(), _cpu_s(server.pid), time.process_time()
             if kind_ == "load":
                 lat, err, got = asyncio.run(
-                    _load(port, headers["Authorization"], ids, args.rate, block_s)
+                    _load(port, headers["Authorization"], ids, args.rate, block_s, trail=trail)
                 )
                 latencies += lat
                 errors += err
@@ -515,6 +544,11 @@ def main(argv: list[str] | None = None) -> int:
             reader.phase = "after"
             time.sleep(0.2)
             reader.stop()
+        if args.latency_csv is not None:
+            with open(args.latency_csv, "w") as f:
+                f.write("due_s,latency_s,path\n")  # due: from the start of the first block
+                f.writelines(f"{d - t_start:.6f},{lat_s:.6f},{path}\n" for d, lat_s, path in trail)
+            print(f"every request's latency: {args.latency_csv}")
         lat_ms = np.asarray(latencies) * 1e3
         n = max(1, len(latencies))
         print(
@@ -565,7 +599,9 @@ def main(argv: list[str] | None = None) -> int:
                 ratio = _ratio(load_a[:, 0].sum(), load_a[:, 1].sum(),
                                idle_a[:, 0].sum(), idle_a[:, 1].sum())  # fmt: skip
                 lo, hi = ratio_interval(idle_a, load_a)
-                if ratio <= 1.0:
+                if idle_a[:, 0].sum() == 0 and load_a[:, 0].sum() == 0:
+                    verdict = "met (no deadline missed in either; the ratio is taken as 1)"
+                elif ratio <= 1.0:
                     verdict = "met (no worse under load)"
                 elif lo <= 1.0:
                     verdict = "higher under load in this run, but within the noise (1 is inside)"

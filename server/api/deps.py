@@ -25,10 +25,11 @@ from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from fastapi.security import APIKeyCookie, OAuth2PasswordBearer
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from server.core.roles import Role
 from server.crud import auth as auth_crud
-from server.db.models import User, utcnow
+from server.db.models import AuthSession, User, utcnow
 from server.services import AppServices
 
 __all__ = [
@@ -104,20 +105,27 @@ def _touch(services: AppServices, auth_id: str) -> None:
         session.commit()
 
 
-def _authenticate(
-    request: Request, services: AppServices, bearer: str | None, cookie: str | None
-) -> tuple[Principal, bool]:
-    """The caller and whether its idle clock should be advanced."""
+def _token(bearer: str | None, cookie: str | None) -> tuple[str, str]:
+    """The presented token and how it came (``bearer`` or ``cookie``); 401 without one."""
     token, via = (bearer, "bearer") if bearer else (cookie, "cookie")
     if not token or len(token) > 200:
         raise _unauthorized("not logged in: send a bearer token or log in")
-    key = services.keys.token_hash(token)
-    found = services.auth_cache.get(key)
-    if found is None:
-        with services.db.reader() as session:
-            found = auth_crud.find_auth_session(session=session, keys=services.keys, token=token)
-        if found is not None:
-            services.auth_cache.put(key, found)
+    return token, via
+
+
+def _look_up(services: AppServices, token: str) -> tuple[AuthSession, User] | None:
+    """The token's login and user from the database (remembered in the auth cache)."""
+    with services.db.reader() as session:
+        found = auth_crud.find_auth_session(session=session, keys=services.keys, token=token)
+    if found is not None:
+        services.auth_cache.put(services.keys.token_hash(token), found)
+    return found
+
+
+def _admit(
+    request: Request, services: AppServices, found: tuple[AuthSession, User] | None, via: str
+) -> tuple[Principal, bool]:
+    """The caller and whether its idle clock should be advanced; 401/403 if not admitted."""
     if found is None:
         raise _unauthorized("the token is not valid; log in again")
     auth, user = found
@@ -143,15 +151,22 @@ def _authenticate(
     return Principal(user=user, auth_id=auth.id, via=via, token_hash=auth.token_hash), stale
 
 
-def get_principal(
+async def get_principal(
     request: Request,
     services: ServicesDep,
     background: BackgroundTasks,
     bearer: Annotated[str | None, Depends(_bearer)],
     cookie: Annotated[str | None, Depends(_cookie)],
 ) -> Principal:
-    """The logged-in caller; 401 without a valid login, 403 for a cookie request without CSRF."""
-    principal, stale = _authenticate(request, services, bearer, cookie)
+    """The logged-in caller; 401 without a valid login, 403 for a cookie request without CSRF.
+
+    On the event loop when the login is in the auth cache (nearly always: no thread hop for
+    it); the database is read on a worker thread when it is not."""
+    token, via = _token(bearer, cookie)
+    found = services.auth_cache.get(services.keys.token_hash(token))
+    if found is None:
+        found = await run_in_threadpool(_look_up, services, token)
+    principal, stale = _admit(request, services, found, via)
     if stale:
         background.add_task(_touch, services, principal.auth_id)
     return principal
@@ -164,9 +179,13 @@ async def get_principal_now(
     bearer: Annotated[str | None, Depends(_bearer)],
     cookie: Annotated[str | None, Depends(_cookie)],
 ) -> Principal:
-    """As :func:`get_principal`, but on the event loop itself (no worker thread): for the
-    e-stop, which must not queue behind other requests."""
-    principal, stale = _authenticate(request, services, bearer, cookie)
+    """As :func:`get_principal`, but never on a worker thread, even to read the database: for
+    the e-stop, which must not queue behind other requests."""
+    token, via = _token(bearer, cookie)
+    found = services.auth_cache.get(services.keys.token_hash(token))
+    if found is None:
+        found = _look_up(services, token)
+    principal, stale = _admit(request, services, found, via)
     if stale:
         background.add_task(_touch, services, principal.auth_id)
     return principal

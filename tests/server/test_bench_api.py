@@ -75,6 +75,18 @@ def test_interval_is_tight_when_every_pair_agrees_and_wide_when_one_pair_decides
     assert lo < 1.0 < point < hi
 
 
+def test_interval_has_no_nan_when_some_draws_have_no_idle_miss() -> None:
+    # One idle block with a stall, one load block with a smaller one: many resamples leave
+    # the idle side without a miss while the load side has one (ratio inf). The bounds must
+    # stay numbers that say so, not NaN from interpolating between inf draws.
+    idle = np.array([[9.0, 3000.0]] + [[0.0, 3000.0]] * 19)
+    load = np.array([[0.0, 3000.0]] * 18 + [[2.0, 3000.0], [0.0, 3000.0]])
+    lo, hi = ratio_interval(idle, load)
+    assert not math.isnan(lo) and not math.isnan(hi)
+    assert lo == 0.0
+    assert math.isinf(hi)
+
+
 def test_reader_files_samples_by_tick_into_the_phase_that_was_current(
     link: ControllerLink,
 ) -> None:

@@ -102,9 +102,21 @@ def test_a_killed_server_loses_under_a_second_and_the_next_one_carries_on(
     )
     events = live.api().get(f"/sessions/{sid}/events").json()["data"]
     assert "trial_interrupted" in [e["kind"] for e in events]
-    # after a reset the next trial runs on the adopted controller
+    # After a reset the next trial runs on the adopted controller, unless the arm crept out of
+    # the patient's range while the power was off: the closed valves trap the oil, but the
+    # vane motors leak (docs/plant.md), so the shoulder sinks under the arm's weight, by about
+    # 5 degrees in the seconds a restart takes on this VM. Then the power-on must be refused,
+    # naming the joint, and no trial may be left behind.
     live.reset_fault_if_latched()
-    third = live.post(f"/sessions/{sid}/trials", json={"protocol_id": short["id"]})
+    r = live.api().post(f"/sessions/{sid}/trials", json={"protocol_id": short["id"]})
+    if r.status_code == 409 and "range-of-motion stop" in r.json()["detail"]:
+        detail = r.json()["detail"]
+        assert "POWER_ON refused" in detail and "on q1 (shoulder abduction)" in detail, detail
+        listed = live.api().get(f"/sessions/{sid}/trials").json()
+        assert [t["id"] for t in listed["data"]] == [first["id"], second["id"]], listed
+        return
+    assert r.status_code == 201, r.text
+    third = r.json()
     t3 = wait_for(
         lambda: (t := live.api().get(f"/trials/{third['id']}").json())["status"] != "running" and t,
         30.0,
