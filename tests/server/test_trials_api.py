@@ -38,6 +38,21 @@ def _wait(cond: Any, timeout_s: float = 30.0, what: str = "condition") -> Any:
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def _wait_past(live: Api, tid: str, percent: float) -> None:
+    """Wait until trial ``tid`` has played more than ``percent`` %; if it ends before that,
+    fail at once with the trial (its status, reason and trip say why)."""
+    v = live.as_role("viewer")
+
+    def past() -> bool:
+        if live.client.get(f"/api/v1/trials/{tid}/progress", headers=v).json()["percent"] > percent:
+            return True
+        t = live.client.get(f"/api/v1/trials/{tid}", headers=v).json()
+        assert t["status"] in ("starting", "running"), t
+        return False
+
+    _wait(past, what=f"{percent:g} % of the trial")
+
+
 @pytest.fixture
 def live(settings: Settings) -> Iterator[Api]:
     # real-time as `limpact serve` runs it; the VM steals ~20 ms from a core now and then, and
@@ -239,15 +254,7 @@ def test_abort_stops_the_trial_and_keeps_its_reason(live: Api) -> None:
     long["blocks"][0] |= {"periods": 20}
     p = _protocol(live, long)
     tid = _start(live, s["id"], p["id"]).json()["id"]
-    _wait(
-        lambda: (
-            live.client.get(
-                f"/api/v1/trials/{tid}/progress", headers=live.as_role("viewer")
-            ).json()["percent"]
-            > 5
-        ),
-        what="5 %",
-    )
+    _wait_past(live, tid, 5.0)
     r = live.client.post(
         f"/api/v1/trials/{tid}/abort",
         json={"reason": "patient asked to stop"},
@@ -290,15 +297,7 @@ def test_a_safety_trip_ends_the_trial_is_stored_and_blocks_the_next(live: Api) -
     long["blocks"][0] |= {"periods": 20}
     p = _protocol(live, long)
     tid = _start(live, s["id"], p["id"]).json()["id"]
-    _wait(
-        lambda: (
-            live.client.get(
-                f"/api/v1/trials/{tid}/progress", headers=live.as_role("viewer")
-            ).json()["percent"]
-            > 5
-        ),
-        what="5 %",
-    )
+    _wait_past(live, tid, 5.0)
     r = live.client.post("/api/v1/status/estop", headers=live.as_role("viewer"))
     assert r.status_code == 200, r.text
     t = _finish(live, tid)
