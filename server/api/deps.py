@@ -113,12 +113,12 @@ def _token(bearer: str | None, cookie: str | None) -> tuple[str, str]:
     return token, via
 
 
-def _look_up(services: AppServices, token: str) -> tuple[AuthSession, User] | None:
-    """The token's login and user from the database (remembered in the auth cache)."""
+def _look_up(services: AppServices, token: str, key: str) -> tuple[AuthSession, User] | None:
+    """The token's login and user from the database, remembered under ``key`` (its hash)."""
     with services.db.reader() as session:
         found = auth_crud.find_auth_session(session=session, keys=services.keys, token=token)
     if found is not None:
-        services.auth_cache.put(services.keys.token_hash(token), found)
+        services.auth_cache.put(key, found)
     return found
 
 
@@ -163,9 +163,10 @@ async def get_principal(
     On the event loop when the login is in the auth cache (nearly always: no thread hop for
     it); the database is read on a worker thread when it is not."""
     token, via = _token(bearer, cookie)
-    found = services.auth_cache.get(services.keys.token_hash(token))
+    key = services.keys.token_hash(token)
+    found = services.auth_cache.get(key)
     if found is None:
-        found = await run_in_threadpool(_look_up, services, token)
+        found = await run_in_threadpool(_look_up, services, token, key)
     principal, stale = _admit(request, services, found, via)
     if stale:
         background.add_task(_touch, services, principal.auth_id)
@@ -182,9 +183,10 @@ async def get_principal_now(
     """As :func:`get_principal`, but never on a worker thread, even to read the database: for
     the e-stop, which must not queue behind other requests."""
     token, via = _token(bearer, cookie)
-    found = services.auth_cache.get(services.keys.token_hash(token))
+    key = services.keys.token_hash(token)
+    found = services.auth_cache.get(key)
     if found is None:
-        found = _look_up(services, token)
+        found = _look_up(services, token, key)
     principal, stale = _admit(request, services, found, via)
     if stale:
         background.add_task(_touch, services, principal.auth_id)
