@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +36,17 @@ from controller.protocol import CompiledProgram
 from controller.safety import Fault, SafetyLimits, SafetyState
 from server.recording import RecordingStats, TrialRecorder
 
-__all__ = ["TrialResult", "TrialRunner", "TrialStartError", "fault_names", "limits_payload"]
+__all__ = [
+    "FOLLOW_GRACE_S",
+    "TrialResult",
+    "TrialRunner",
+    "TrialStartError",
+    "fault_names",
+    "limits_payload",
+]
+
+#: How long the controller's beat may stay stale (s) before a trial stops being followed.
+FOLLOW_GRACE_S = 2.0
 
 Send = Callable[[CommandKind, list[float], float], Ack]
 
@@ -176,8 +187,19 @@ class TrialRunner:
     def _follow(self) -> None:
         assert self.recorder is not None
         rec = self.recorder
+        silent_since: float | None = None
         while not rec.wait(0.05):
-            if not self.client.controller_alive(timeout_s=0.5):
+            # A silence shorter than the grace is a stall (of this VM, of the controller's
+            # process, of this one), not the end: the program plays on and the recorder
+            # catches up from the ring. Giving up at the first stale beat once recorded a
+            # playing trial as "aborted".
+            if self.client.controller_alive(timeout_s=0.5):
+                silent_since = None
+                continue
+            now = time.monotonic()
+            if silent_since is None:
+                silent_since = now
+            elif now - silent_since > FOLLOW_GRACE_S:
                 rec.stop()
                 break
         stats = rec.stop()
@@ -189,6 +211,13 @@ class TrialRunner:
         n = self.program.n_samples
         if not self.client.controller_alive(timeout_s=0.5):
             status, reason = "failed", "the controller stopped during the trial"
+        elif state is SafetyState.RUNNING:
+            # Only after a silence longer than the grace: the program may still be playing.
+            status = "failed"
+            reason = (
+                f"the controller's telemetry was silent for more than {FOLLOW_GRACE_S:g} s "
+                "during the trial; the program may have played on unrecorded"
+            )
         elif state in (SafetyState.FAULT, SafetyState.ESTOP):
             status = "tripped"
             reason = f"the safety layer tripped ({', '.join(faults) or state.name})"

@@ -6,6 +6,8 @@ from __future__ import annotations
 import copy
 import hashlib
 import io
+import os
+import signal
 import time
 import zipfile
 from collections.abc import Iterator
@@ -24,6 +26,7 @@ from server.main import create_app
 from server.recording import TrialRecorder, read_recording, sha256_file
 from server.services import default_controller_command
 from server.trial_manager import recover
+from server.trials import FOLLOW_GRACE_S
 from tests.server.conftest import FIT, Api
 from tests.server.test_protocols_api import PRBS
 
@@ -311,6 +314,32 @@ def test_a_safety_trip_ends_the_trial_is_stored_and_blocks_the_next(live: Api) -
     assert again.status_code == 409
     assert any(k in again.json()["detail"] for k in ("fault latched", "ESTOP (ESTOP)"))
     _reset(live)
+
+
+def test_a_controller_stalled_shorter_than_the_grace_does_not_end_the_trial(live: Api) -> None:
+    # The controller's process is stopped for real (SIGSTOP) for longer than its beat may be
+    # stale (0.5 s) but within the follower's grace, and shorter than the 1000-tick overrun
+    # streak this fixture allows: the trial must play on and complete, not be recorded as
+    # aborted while the program was still playing.
+    s = _ready_session(live)
+    long = copy.deepcopy(PRBS)
+    long["name"] = "stalled prbs"
+    long["blocks"][0] |= {"periods": 3}
+    tid = _start(live, s["id"], _protocol(live, long)["id"]).json()["id"]
+    _wait_past(live, tid, 10.0)
+    pid = live.client.get("/api/v1/status", headers=live.as_role("viewer")).json()["controller"][
+        "pid"
+    ]
+    assert isinstance(pid, int) and pid > 0
+    assert FOLLOW_GRACE_S > 0.8
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(0.8)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    t = _finish(live, tid)
+    assert t["status"] == "completed", (t["status"], t["reason"], t["trip"])
+    assert t["samples_played"] == t["n_samples"]
 
 
 def test_the_session_export_is_a_checksummed_bids_bundle_for_clinicians(live: Api) -> None:
