@@ -28,9 +28,31 @@ if [ ! -f "$PGDIR/PG_VERSION" ]; then
         --auth-host=scram-sha-256 >&2
 fi
 
-if as_pg "$BIN/pg_ctl" -D "$PGDIR" status >/dev/null 2>&1; then
-    PORT="$(sed -n 4p "$PGDIR/postmaster.pid")"
-else
+# A cluster is reused only if it answers. `pg_ctl status` is not enough: it trusts the PID in
+# postmaster.pid, and after a reboot or a restored machine image that PID can belong to another
+# process while no server listens (psql then fails with "connection refused").
+postmaster_alive() {
+    local pid
+    pid="$(sed -n 1p "$PGDIR/postmaster.pid" 2>/dev/null)" || return 1
+    [ -n "$pid" ] && [ -r "/proc/$pid/cmdline" ] || return 1
+    tr '\0' ' ' <"/proc/$pid/cmdline" | grep -q -- "postgres" &&
+        [ "$(readlink -f "/proc/$pid/cwd" 2>/dev/null)" = "$(readlink -f "$PGDIR")" ]
+}
+PORT=""
+if [ -f "$PGDIR/postmaster.pid" ]; then
+    if postmaster_alive; then
+        PORT="$(sed -n 4p "$PGDIR/postmaster.pid")"
+        if ! "$BIN/pg_isready" -q -h "$PGDIR" -p "$PORT" -t 60; then
+            echo "postgres_ci: the server of $PGDIR (port $PORT) does not answer; restarting it" >&2
+            as_pg "$BIN/pg_ctl" -D "$PGDIR" -m fast -w -t 60 stop >&2 || true
+            PORT=""
+        fi
+    else
+        echo "postgres_ci: removing the stale $PGDIR/postmaster.pid (no server of its own runs)" >&2
+        rm -f "$PGDIR/postmaster.pid" "$PGDIR"/.s.PGSQL.*
+    fi
+fi
+if [ -z "$PORT" ]; then
     PORT="$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
     as_pg "$BIN/pg_ctl" -D "$PGDIR" -l "$PGDIR/server.log" -w -t 60 \
         -o "-p $PORT -k $PGDIR -c listen_addresses=127.0.0.1 -c fsync=off" start >&2
