@@ -20,12 +20,15 @@ as_pg() {
     if [ "$(id -u)" = 0 ]; then runuser -u postgres -- "$@"; else "$@"; fi
 }
 
-if [ ! -f "$PGDIR/PG_VERSION" ]; then
+new_cluster() {
     rm -rf "$PGDIR"
     mkdir -p "$PGDIR"
-    [ "$(id -u)" = 0 ] && chown postgres: "$PGDIR"
+    if [ "$(id -u)" = 0 ]; then chown postgres: "$PGDIR"; fi
     as_pg "$BIN/initdb" -D "$PGDIR" -U postgres -E UTF8 --auth-local=trust \
         --auth-host=scram-sha-256 >&2
+}
+if [ ! -f "$PGDIR/PG_VERSION" ]; then
+    new_cluster
 fi
 
 # A cluster is reused only if it answers. `pg_ctl status` is not enough: it trusts the PID in
@@ -52,10 +55,21 @@ if [ -f "$PGDIR/postmaster.pid" ]; then
         rm -f "$PGDIR/postmaster.pid" "$PGDIR"/.s.PGSQL.*
     fi
 fi
-if [ -z "$PORT" ]; then
+start_cluster() {
     PORT="$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
     as_pg "$BIN/pg_ctl" -D "$PGDIR" -l "$PGDIR/server.log" -w -t 60 \
         -o "-p $PORT -k $PGDIR -c listen_addresses=127.0.0.1 -c fsync=off" start >&2
+}
+if [ -z "$PORT" ]; then
+    # The cluster holds nothing worth keeping (each test makes its own database): if a left-over
+    # one does not start (say it was copied mid-write with fsync off), it is made anew.
+    if ! start_cluster; then
+        echo "postgres_ci: the cluster in $PGDIR did not start; its log ends:" >&2
+        tail -n 20 "$PGDIR/server.log" >&2 || true
+        echo "postgres_ci: making a new cluster in $PGDIR" >&2
+        new_cluster
+        start_cluster
+    fi
 fi
 
 PASSWORD="$(python3 -c 'import secrets; print(secrets.token_hex(16))')"

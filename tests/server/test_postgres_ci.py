@@ -128,3 +128,15 @@ def test_a_stale_pid_file_naming_another_live_process_does_not_stop_ci(pgdir: Pa
             os.kill(int(sleeper), signal.SIGKILL)
         impostor.kill()
         impostor.wait(timeout=10)
+
+
+def test_a_left_over_cluster_that_does_not_start_is_made_anew(pgdir: Path) -> None:
+    _run_script(pgdir)
+    _stop(pgdir)
+    # A cluster the server refuses to start from: its control file is gone.
+    (pgdir / "global" / "pg_control").unlink()
+
+    url = _run_script(pgdir)
+
+    assert _answers(url) == 42
+    assert (pgdir / "global" / "pg_control").is_file()
