@@ -482,12 +482,16 @@ class TrialManager:
 
     def progress(self, *, session: Session, trial_id: str) -> TrialProgress:
         """Progress of a trial (live while it runs, else from the record)."""
-        t = session.get(Trial, trial_id)
-        if t is None:
-            raise NotFoundError(f"trial {trial_id} not found")
         a = self._active
-        if a is not None and a.trial_id == trial_id and not a.stored:
-            # running, or ended and its outcome not stored yet: the runner knows best
+        if a is not None and a.trial_id != trial_id:
+            a = None
+        t = None if a is not None and not a.stored else session.get(Trial, trial_id)
+        if t is None and a is None:
+            raise NotFoundError(f"trial {trial_id} not found")
+        # Running, or ended and its outcome not stored yet: the runner knows best. So too when
+        # this request's read of the row began before the outcome was committed (the row still
+        # says it runs): the record would say 0 % for a trial that had played to its end.
+        if a is not None and (t is None or t.status in UNFINISHED):
             p = a.runner.progress()
             return TrialProgress(
                 trial_id=trial_id,
@@ -500,6 +504,7 @@ class TrialManager:
                 safety_state=p["state"],
                 reason="running",
             )
+        assert t is not None
         snap = self.services.monitor.snapshot() if self.services.monitor is not None else None
         return recorded_progress(t, snap.safety_state if snap is not None else None)
 

@@ -243,11 +243,13 @@ class TrialRunner:
     # ------------------------------------------------------------------ operator
     def progress(self) -> dict[str, Any]:
         """Percent done, time left, the current block, and the state."""
-        got = self.client.newest(self._last)
         n = self.program.n_samples
-        idx = int(self._last[self._i_index]) if got else 0
-        if self.result is not None:
+        if self.result is not None:  # over: the link may be detached; the last sample stands
+            got: tuple[int, np.ndarray] | None = (self.result.ended_tick, self._last)
             idx = self.result.samples_played
+        else:
+            got = self.client.newest(self._last)
+            idx = int(self._last[self._i_index]) if got else 0
         ev = self.program.event_at(max(idx - 1, 0))
         return {
             "percent": 100.0 * min(idx, n) / n,
