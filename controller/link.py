@@ -160,6 +160,7 @@ class CommandKind(enum.IntEnum):
     SET_LIMITS = 9
     LOAD_PROGRAM = 10
     ESTOP = 11
+    RETURN_TO_RANGE = 12
 
 
 class AckStatus(enum.IntEnum):

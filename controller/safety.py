@@ -53,6 +53,8 @@ __all__ = [
     "BLACK_BOX_SAMPLES",
     "DEVICE_MAX_POWER_W",
     "REQUEST_KINDS",
+    "RETURN_TIMEOUT_S",
+    "RETURN_TOLERANCE_RAD",
     "BlackBox",
     "Fault",
     "FaultRecord",
@@ -77,7 +79,13 @@ REQUEST_KINDS = (
     "abort",
     "reset",
     "estop",
+    "return_to_range",
 )
+#: While the arm is brought back into the patient's range (``return_to_range``), how much
+#: further out than it has already been a returning joint may go before the ROM stop trips, rad.
+RETURN_TOLERANCE_RAD = 0.02
+#: A return into range that has not ended after this long trips the ROM stop, s.
+RETURN_TIMEOUT_S = 20.0
 
 
 class SafetyState(IntEnum):
@@ -90,7 +98,8 @@ class SafetyState(IntEnum):
         inside the patient range of motion.
     IDLE
         Power on; the controller may only render zero impedance (gravity compensation) or hold
-        the current pose. All trips except the heartbeat are live.
+        the current pose, or, after ``return_to_range``, bring the joints that are outside the
+        patient range slowly back inside it. All trips except the heartbeat are live.
     ARMED
         A program has been loaded and checked by the server and waits for ``start``; the tick
         still holds. The server heartbeat must stay fresh.
@@ -181,6 +190,7 @@ _TRIPS_IN_STATE = (
 # Conditions that refuse power_on / arm / start (the heartbeat is checked apart for arm/start).
 _BLOCKS_POWER = _ESTOP | _SENSOR_FAULTS | _MOTION_FAULTS
 _POWERED = (SafetyState.IDLE, SafetyState.ARMED, SafetyState.RUNNING)
+_RETURN_HINT = "; return_to_range brings the arm back inside the range under supervision"
 
 # Rows of SafetyInputs.values.
 _N_ROWS = 9
@@ -656,9 +666,11 @@ class SafetyLayer:
     OFF), ``arm`` (IDLE -> ARMED, needs ``program_checked=True`` and a fresh heartbeat), ``start``
     (ARMED -> RUNNING), ``stop`` (ARMED/RUNNING -> IDLE), ``finish`` (end of program, RUNNING ->
     IDLE), ``abort`` (IDLE/ARMED/RUNNING -> FAULT, latched as ``OPERATOR_ABORT``), ``reset``
-    (FAULT/ESTOP -> OFF when the conditions are gone), ``estop`` (any -> ESTOP). The requests
-    that make things safer (``power_off``, ``stop``, ``abort``, ``estop``) are never refused;
-    where they would change nothing they say so.
+    (FAULT/ESTOP -> OFF when the conditions are gone), ``estop`` (any -> ESTOP),
+    ``return_to_range`` (OFF/FAULT/ESTOP -> IDLE when the only condition is a joint outside the
+    patient range: clears the latch and lets that joint come back, see :attr:`returning`).
+    The requests that make things safer (``power_off``, ``stop``, ``abort``, ``estop``) are
+    never refused; where they would change nothing they say so.
     """
 
     def __init__(self, limits: SafetyLimits | None = None, black_box: BlackBox | None = None):
@@ -685,6 +697,12 @@ class SafetyLayer:
         self._stuck_anchor = [0.0] * n
         self._stuck_primed = False
         self._finite = np.zeros((_N_ROWS, N_JOINTS), dtype=bool)
+        # return_to_range: per joint, how far outside the patient ROM it still is (rad), or -1
+        # once it is inside (or was inside when the return began: no allowance at all).
+        self._returning = False
+        self._ret_excess = [-1.0] * N_JOINTS
+        self._ret_deadline_tick = 0
+        self._q_last: list[float] = [0.0] * N_JOINTS
         self._apply_limits(self._limits)
 
     # ----------------------------------------------------------------------------- limits
@@ -721,6 +739,11 @@ class SafetyLayer:
             return False, (
                 f"set_limits refused in {self._state.name}: stop the program first (IDLE or OFF)"
             )
+        if self._returning:
+            return False, (
+                "set_limits refused in IDLE: the arm is returning into the patient range; "
+                "wait for the return to end (or power_off)"
+            )
         if not isinstance(limits, SafetyLimits):
             return False, f"set_limits refused: {limits!r} is not a SafetyLimits"
         try:
@@ -740,6 +763,11 @@ class SafetyLayer:
     def state_since_tick(self) -> int:
         """Tick of the last state change."""
         return self._state_since_tick
+
+    @property
+    def returning(self) -> bool:
+        """True while ``return_to_range`` brings the arm back inside the patient ROM (IDLE)."""
+        return self._returning
 
     @property
     def power_enabled(self) -> bool:
@@ -911,6 +939,8 @@ class SafetyLayer:
                 self._note(_I_HEARTBEAT, -1, "heartbeat age", hb, lim.heartbeat_timeout_s)
 
         self._cond = cond
+        if self._returning:
+            self._follow_return()
         new = cond & _TRIPS_IN_STATE[state] & ~self._latched
         if new:
             self._trip(new, tick)
@@ -962,7 +992,11 @@ class SafetyLayer:
             if power > plim and not cond & _POWER:
                 cond |= _POWER
                 note(_I_POWER, j, "joint power", power, plim)
-            if (q > rmax[j] or q < rmin[j]) and not cond & _ROM:
+            if (
+                (q > rmax[j] or q < rmin[j])
+                and not cond & _ROM
+                and not (self._returning and self._return_allows(j, q))
+            ):
                 cond |= _ROM
                 note(_I_ROM, j, "joint angle", q, rmax[j] if q > rmax[j] else rmin[j])
             mot = mot_row[j]
@@ -992,6 +1026,7 @@ class SafetyLayer:
                     cond |= _RANGE
                     note(_I_RANGE, j, "chamber B pressure", pb, p_lo if pb < p_lo else p_hi)
 
+        self._q_last = q_row
         cond |= self._check_stuck(mot_row, pot_row, tau_row, pa_row, pb_row, powered)
         if powered:
             cond |= self._check_jam(q_row, qd_row, tau_row, cmd_row, ref_row)
@@ -1000,6 +1035,46 @@ class SafetyLayer:
             for j in range(N_JOINTS):
                 streak[j] = 0
         return cond
+
+    def _return_allows(self, j: int, q: float) -> bool:
+        """During ``return_to_range``: may joint ``j`` be outside the ROM at ``q`` this tick?
+
+        Only a joint that was outside when the return began, only until the deadline, never
+        more than :data:`RETURN_TOLERANCE_RAD` further out than it has already been, and never
+        again once it has come back inside.
+        """
+        best = self._ret_excess[j]
+        if best < 0.0 or self._last_tick > self._ret_deadline_tick:
+            return False
+        excess = q - self._rmax[j] if q > self._rmax[j] else self._rmin[j] - q
+        if excess > best + RETURN_TOLERANCE_RAD:
+            return False
+        if excess < best:
+            self._ret_excess[j] = excess
+        return True
+
+    def _follow_return(self) -> None:
+        """A joint back inside the ROM loses its allowance; when all are inside, the return ends."""
+        excess = self._ret_excess
+        done = True
+        for j, q in enumerate(self._q_last):
+            if excess[j] >= 0.0:
+                if self._rmin[j] <= q <= self._rmax[j]:
+                    excess[j] = -1.0
+                else:
+                    done = False
+        if done:
+            self._returning = False
+
+    def _joints_outside(self) -> list[tuple[int, float, float]]:
+        """(joint, angle, limit passed) of each joint outside the patient ROM in the last sample."""
+        out = []
+        for j, q in enumerate(self._q_last):
+            if q > self._rmax[j]:
+                out.append((j, q, self._rmax[j]))
+            elif q < self._rmin[j]:
+                out.append((j, q, self._rmin[j]))
+        return out
 
     def _check_stuck(
         self,
@@ -1139,6 +1214,8 @@ class SafetyLayer:
             self._state = SafetyState.FAULT
 
     def _enter(self, state: SafetyState, tick: int) -> None:
+        if state is not SafetyState.IDLE:
+            self._returning = False
         self._state = state
         self._state_since_tick = tick
 
@@ -1214,6 +1291,7 @@ class SafetyLayer:
         if blocking:
             return False, (
                 f"power_on refused in OFF: clear this first: {self._blocking_text(blocking)}"
+                + _RETURN_HINT * (blocking == _ROM)
             )
         return self._move("power_on", SafetyState.IDLE, tick)
 
@@ -1240,6 +1318,11 @@ class SafetyLayer:
             return False, "arm refused in OFF: power_on first (IDLE is needed)"
         if st is not SafetyState.IDLE:
             return False, f"arm refused in {st.name}: stop first (IDLE is needed)"
+        if self._returning:
+            return False, (
+                "arm refused in IDLE: the arm is still returning into the patient range; wait "
+                "for the return to end"
+            )
         if not program_checked:
             return False, "arm refused in IDLE: load a program and have it checked first"
         stale = self._heartbeat_refusal("arm")
@@ -1297,6 +1380,50 @@ class SafetyLayer:
             self._record(_ESTOP, tick)
         return self._move("estop", SafetyState.ESTOP, tick)
 
+    def _req_return_to_range(self, tick: int, _p: bool) -> tuple[bool, str]:
+        st = self._state
+        kind = "return_to_range"
+        if self._cond & _ESTOP:
+            return False, f"{kind} refused in {st.name}: the e-stop input is pressed; release it"
+        if st not in (SafetyState.OFF, SafetyState.FAULT, SafetyState.ESTOP):
+            return False, (
+                f"{kind} refused in {st.name}: allowed without power only (OFF, FAULT or "
+                "ESTOP with the input released); power_off first"
+            )
+        if not self._checked:
+            return False, f"{kind} refused in {st.name}: no sensor sample has been checked yet"
+        stale = self._heartbeat_refusal(kind)  # the server must be there to watch the move
+        if stale is not None:
+            return stale
+        other = self._cond & _BLOCKS_POWER & ~_ROM
+        if other:
+            return False, (
+                f"{kind} refused in {st.name}: clear this first: {self._blocking_text(other)}"
+            )
+        outside = self._joints_outside()
+        if not outside:
+            then = "reset, then power_on" if st is SafetyState.FAULT else "power_on"
+            return False, (
+                f"{kind} refused in {st.name}: every joint is inside the patient range; {then}"
+            )
+        self._latched = 0
+        self._faults.clear()
+        if self._black_box is not None:
+            self._black_box.unfreeze()
+        for j in range(N_JOINTS):
+            self._ret_excess[j] = -1.0
+        for j, q, limit in outside:
+            self._ret_excess[j] = abs(q - limit)
+        self._ret_deadline_tick = tick + round(RETURN_TIMEOUT_S * RATE_HZ)
+        self._move(kind, SafetyState.IDLE, tick)
+        self._returning = True
+        joints = ", ".join(
+            f"{JOINT_NAMES[j]} ({JOINT_LABELS[j]}) from {math.degrees(q):.1f} deg "
+            f"(limit {math.degrees(lim):.1f} deg)"
+            for j, q, lim in outside
+        )
+        return True, f"{kind}: {st.name} -> IDLE, returning {joints}"
+
     def _req_reset(self, tick: int, _p: bool) -> tuple[bool, str]:
         st = self._state
         if st not in (SafetyState.FAULT, SafetyState.ESTOP):
@@ -1311,6 +1438,8 @@ class SafetyLayer:
             return False, (
                 f"reset refused in {st.name}: the condition is still present: "
                 f"{self._blocking_text(still)}"
+                + _RETURN_HINT
+                * (still == _ROM and not self._cond & ~_ROM & _BLOCKS_POWER)
             )
         self._latched = 0
         self._faults.clear()
@@ -1329,4 +1458,5 @@ _HANDLERS = {
     "abort": SafetyLayer._req_abort,
     "reset": SafetyLayer._req_reset,
     "estop": SafetyLayer._req_estop,
+    "return_to_range": SafetyLayer._req_return_to_range,
 }

@@ -12,7 +12,9 @@ which validates them, asks the safety layer, and answers ``(accepted, reason)``;
 What the station does in each safety state:
 
 * OFF, FAULT, ESTOP: controller off (valves 0 V), power enable off (``safety.enforce``).
-* IDLE: zero impedance (gravity compensation only) by default, or hold (``SET_MODE``).
+* IDLE: zero impedance (gravity compensation only) by default, or hold (``SET_MODE``). After
+  ``RETURN_TO_RANGE``: position control of a reference slewed at ``RETURN_SPEED_RAD_S`` from the
+  pose to just inside the patient's range, then hold there.
 * ARMED: a program is loaded; hold the pose.
 * RUNNING: the program plays sample by sample (position mode: reference angle, velocity and a
   torque feed-forward; torque mode: reference torque), every sample limited again to the
@@ -33,7 +35,7 @@ from typing import Protocol
 import numpy as np
 
 from controller.backend import ActuatorCommand, SensorFrame
-from controller.device import MAX_TORQUE_NM, N_JOINTS
+from controller.device import DT_S, MAX_TORQUE_NM, N_JOINTS
 from controller.link import CommandKind
 from controller.safety import BlackBox, SafetyInputs, SafetyLayer, SafetyLimits, SafetyState
 from controller.tick import Controller, ControllerState, Mode
@@ -155,6 +157,20 @@ _IDLE_MODES = (Mode.ZERO_IMPEDANCE, Mode.HOLD)
 _POWERED_STATES = frozenset({SafetyState.IDLE, SafetyState.ARMED, SafetyState.RUNNING})
 _PROGRAM_MODES = (Mode.POSITION, Mode.TORQUE)
 _LIMITS_PAYLOAD = 13  # 4 torque limits, power limit, 4 ROM minima, 4 ROM maxima
+#: Commands without payload that are safety-layer requests.
+_REQUESTS = {
+    CommandKind.POWER_ON: "power_on",
+    CommandKind.POWER_OFF: "power_off",
+    CommandKind.START: "start",
+    CommandKind.STOP: "stop",
+    CommandKind.ABORT: "abort",
+    CommandKind.RESET_FAULT: "reset",
+    CommandKind.ESTOP: "estop",
+    CommandKind.RETURN_TO_RANGE: "return_to_range",
+}
+#: Speed of the reference that ``RETURN_TO_RANGE`` slews into the patient range, rad/s (about
+#: 5.7 deg/s: slow enough to be watched and stopped, fast enough to end in a few seconds).
+RETURN_SPEED_RAD_S = 0.1
 
 
 def _payload_error(kind: CommandKind, payload: np.ndarray, size: int) -> str | None:
@@ -235,6 +251,10 @@ class Station:
         self._i_utc = CHANNEL_INDEX["utc_s"]
         self._rom_lo = np.array(self.safety.limits.rom_min_rad)
         self._rom_hi = np.array(self.safety.limits.rom_max_rad)
+        self.returning = False  # the station is slewing the arm into range (RETURN_TO_RANGE)
+        self._return_target = np.zeros(N_JOINTS)
+        self._return_step = np.zeros(N_JOINTS)
+        self._return_moving = np.zeros(N_JOINTS, dtype=bool)
         controller.set_mode(Mode.OFF)
 
     # ------------------------------------------------------------------ limits and commands
@@ -255,21 +275,12 @@ class Station:
         saf = self.safety
         ctl = self.controller
         K = CommandKind
-        if kind in (K.POWER_ON, K.POWER_OFF, K.START, K.STOP, K.ABORT, K.RESET_FAULT, K.ESTOP):
+        if kind in _REQUESTS:
             if payload.size:
                 err = _payload_error(kind, payload, 0)
                 if err:
                     return False, err
-            request = {
-                K.POWER_ON: "power_on",
-                K.POWER_OFF: "power_off",
-                K.START: "start",
-                K.STOP: "stop",
-                K.ABORT: "abort",
-                K.RESET_FAULT: "reset",
-                K.ESTOP: "estop",
-            }[kind]
-            ok, reason = saf.request(request, tick)
+            ok, reason = saf.request(_REQUESTS[kind], tick)
             if ok:
                 self._follow_state(tick)
             return ok, reason
@@ -371,7 +382,9 @@ class Station:
                 ctl.set_mode(Mode.OFF)
             self.program = None
         elif state == SafetyState.IDLE:
-            if self.last_state in (SafetyState.ARMED, SafetyState.RUNNING):
+            if self.safety.returning and not self.returning:
+                self._begin_return()
+            elif self.last_state in (SafetyState.ARMED, SafetyState.RUNNING):
                 ctl.set_mode(Mode.HOLD)  # after a program: hold where it ended
                 self.program = None
             elif ctl.mode not in _IDLE_MODES:
@@ -383,6 +396,38 @@ class Station:
             self.program_index = 0
             ctl.set_mode(self.program_mode)
         self.last_state = state
+
+    def _begin_return(self) -> None:
+        """Track a reference from the current pose to just inside the soft walls."""
+        ctl = self.controller
+        lim = self.safety.limits
+        margin = lim.soft_wall_margin_rad
+        lo = self._rom_lo + margin
+        hi = self._rom_hi - margin
+        mid = 0.5 * (self._rom_lo + self._rom_hi)
+        target = np.clip(ctl.state.q_rad, np.minimum(lo, mid), np.maximum(hi, mid))
+        self._return_target[:] = target
+        np.not_equal(target, ctl.state.q_rad, out=self._return_moving)
+        ctl.set_mode(Mode.HOLD)  # reference = the measured pose, velocity 0
+        ctl.ref_tau_nm[:] = 0.0
+        ctl.set_mode(Mode.POSITION)
+        self.returning = True
+
+    def _slew_return(self) -> bool:
+        """One tick of the return: move the reference towards the target at the return speed.
+
+        Returns False (and changes nothing) once the reference is at the target.
+        """
+        ctl = self.controller
+        step = self._return_step
+        np.subtract(self._return_target, ctl.ref_q_rad, out=step)
+        if float(np.max(np.abs(step))) < 1e-9:
+            return False
+        dmax = RETURN_SPEED_RAD_S * DT_S
+        np.clip(step, -dmax, dmax, out=step)
+        ctl.ref_q_rad += step
+        np.multiply(step, 1.0 / DT_S, out=ctl.ref_qd_rad_s)
+        return True
 
     def step(
         self,
@@ -417,8 +462,20 @@ class Station:
             self._follow_state(tick)
         if state is SafetyState.RUNNING:
             self._play(tick)
+        elif self.returning:
+            # The safety layer ends the return once every joint is inside the range; the
+            # reference goes on to its target, just inside the soft walls, and holds there.
+            if state is SafetyState.IDLE and ctl.mode == Mode.POSITION and self._slew_return():
+                pass
+            else:  # at the target, another idle mode chosen, or the power went off
+                self.returning = False
+                if state is SafetyState.IDLE and ctl.mode == Mode.POSITION:
+                    ctl.set_mode(Mode.HOLD)
+                    ctl.ref_q_rad[:] = self._return_target  # hold the target: no step
         if state in _POWERED_STATES:
             self.safety.soft_wall_torque(st.q_rad, st.qd_rad_s, ctl.tau_extra_nm)
+            if self.returning:  # the slow reference brings these joints in, not the wall
+                ctl.tau_extra_nm[self._return_moving] = 0.0
         else:
             ctl.tau_extra_nm[:] = 0.0
         ctl.compute(command)

@@ -498,6 +498,41 @@ def test_abort_latches_a_fault_that_only_reset_clears_and_the_black_box_holds_2_
     assert int(sample[I_STATE]) == SafetyState.OFF and int(sample[I_LATCHED]) == 0
 
 
+def test_an_arm_outside_the_patient_range_is_brought_back_inside_over_the_link(
+    client: LinkClient, beater: Beater
+) -> None:
+    _to_idle(client, beater)
+    _send(client, CommandKind.POWER_OFF)
+    q = _newest(client)[1][Q]
+    lo = [float(v) for v in ROM_MIN_RAD]
+    lo[0] = float(q[0]) + 0.03  # the patient's minimum now lies above where the arm rests
+    patient = [20.0] * 4 + [250.0] + lo + [float(v) for v in ROM_MAX_RAD]
+    try:
+        _send(client, CommandKind.SET_LIMITS, *patient)
+        reason = _refused(client, CommandKind.POWER_ON)
+        assert "range-of-motion stop on q1" in reason and "return_to_range" in reason, reason
+        assert "returning q1 (shoulder abduction)" in _send(client, CommandKind.RETURN_TO_RANGE)
+        _, done = _wait_for(
+            client,
+            lambda s: int(s[I_STATE]) == SafetyState.IDLE and int(s[I_MODE]) == Mode.HOLD,
+            timeout_s=5.0,
+        )
+        assert int(done[I_LATCHED]) == 0, _diagnosis(client)
+        time.sleep(0.3)
+        tick, now = _newest(client)
+        assert int(now[I_STATE]) == SafetyState.IDLE, _diagnosis(client)
+        assert lo[0] < float(now[Q][0]) < lo[0] + 0.1  # inside, near the soft wall's edge
+        _, recent, _ = client.read_since(tick - 250)
+        assert np.all(recent[:, Q][:, 0] >= lo[0])  # and it stays there
+    finally:
+        _command(client, CommandKind.POWER_OFF, ())
+        if _state(client) == SafetyState.OFF:
+            _command(client, CommandKind.SET_LIMITS, tuple(
+                [20.0] * 4 + [250.0] + [float(v) for v in ROM_MIN_RAD]
+                + [float(v) for v in ROM_MAX_RAD]
+            ))  # fmt: skip
+
+
 def test_bad_commands_are_refused_with_a_reason_and_the_loop_keeps_ticking(
     main: Running, client: LinkClient, beater: Beater
 ) -> None:

@@ -99,6 +99,145 @@ def test_power_on_refused_outside_patient_rom() -> None:
     assert "OFF" in reason and "range-of-motion" in reason and "q4" in reason
 
 
+# ------------------------------------------------------------------------- return to range
+PATIENT = SafetyLimits(rom_min_rad=(-0.087, -0.3, -0.5, 0.2))
+
+
+def _outside_q1(excess_rad: float = 0.03) -> SafetyInputs:
+    inp = healthy()
+    q = inp.q_rad.copy()
+    q[0] = PATIENT.rom_min_rad[0] - excess_rad  # crept below the patient's minimum
+    for row in (inp.q_rad, inp.q_ref_rad, inp.motor_angle_rad, inp.pot_angle_rad):
+        row[:] = q
+    return inp
+
+
+def _set_q1(inp: SafetyInputs, q1: float) -> None:
+    for row in (inp.q_rad, inp.q_ref_rad, inp.motor_angle_rad, inp.pot_angle_rad):
+        row[0] = q1
+
+
+def test_power_on_and_reset_outside_the_rom_point_to_return_to_range() -> None:
+    layer, inp = bring_to(S.OFF, PATIENT, _outside_q1())
+    ok, reason = layer.request("power_on", 1)
+    assert not ok and "range-of-motion stop on q1" in reason and "return_to_range" in reason
+    # In FAULT the creep is latched as a ROM stop (recorded in safe states): reset is refused.
+    layer, inp = bring_to(S.FAULT, PATIENT)
+    _set_q1(inp, PATIENT.rom_min_rad[0] - 0.03)
+    layer.check(inp, 1)
+    assert layer.latched & Fault.ROM_LIMIT
+    ok, reason = layer.request("reset", 2)
+    assert not ok and "still present" in reason and "return_to_range" in reason
+    assert layer.state is S.FAULT
+
+
+@pytest.mark.parametrize("start", [S.OFF, S.FAULT, S.ESTOP])
+def test_return_to_range_powers_on_and_ends_once_every_joint_is_inside(start: SafetyState) -> None:
+    if start is S.OFF:
+        layer, inp = bring_to(S.OFF, PATIENT, _outside_q1())
+    else:  # latched, and the arm sank out of range afterwards (recorded, so reset is refused)
+        layer, inp = bring_to(start, PATIENT)
+        _set_q1(inp, PATIENT.rom_min_rad[0] - 0.03)
+        layer.check(inp, 1)
+    ok, reason = layer.request("return_to_range", 2)
+    assert ok, reason
+    assert layer.state is S.IDLE and layer.power_enabled and layer.returning
+    assert layer.latched == Fault.NONE  # the request resets what was latched
+    assert "q1 (shoulder abduction) from -6.7 deg (limit -5.0 deg)" in reason
+    ok, why = layer.request("arm", 3, program_checked=True)
+    assert not ok and "returning" in why
+    ok, why = layer.set_limits(SafetyLimits())
+    assert not ok and "returning" in why
+    # The joint comes back a little at a time; none of it trips.
+    q1 = PATIENT.rom_min_rad[0] - 0.03
+    for k in range(4, 40):
+        q1 += 0.001
+        _set_q1(inp, q1)
+        assert layer.check(inp, k) is S.IDLE, layer.describe()
+    assert not layer.returning  # inside again: the return is over, the ROM stop is back
+    assert layer.request("arm", 41, program_checked=True)[0]
+
+
+def test_a_returning_joint_that_goes_further_out_trips() -> None:
+    layer, inp = bring_to(S.OFF, PATIENT, _outside_q1(0.03))
+    assert layer.request("return_to_range", 1)[0]
+    lo = PATIENT.rom_min_rad[0]
+    _set_q1(inp, lo - 0.01)  # closer: fine, and the allowance shrinks to it
+    assert layer.check(inp, 2) is S.IDLE
+    _set_q1(inp, lo - 0.01 - 0.015)  # further out, but within the tolerance
+    assert layer.check(inp, 3) is S.IDLE
+    _set_q1(inp, lo - 0.01 - 0.025)  # more than RETURN_TOLERANCE_RAD beyond its best
+    assert layer.check(inp, 4) is S.FAULT
+    assert layer.first_fault is not None and layer.first_fault.fault == Fault.ROM_LIMIT
+
+
+def test_a_joint_back_inside_gets_no_allowance_and_others_never_had_one() -> None:
+    layer, inp = bring_to(S.OFF, PATIENT, _outside_q1(0.03))
+    assert layer.request("return_to_range", 1)[0]
+    # q4 was inside when the return began: leaving the range trips at once.
+    inp.q_rad[3] = PATIENT.rom_min_rad[3] - 0.001
+    assert layer.check(inp, 2) is S.FAULT and layer.first_fault is not None
+    assert layer.first_fault.joint == 3
+
+    layer, inp = bring_to(S.OFF, PATIENT, _outside_q1(0.03))
+    layer.request("return_to_range", 1)
+    _set_q1(inp, PATIENT.rom_min_rad[0] + 0.001)
+    layer.check(inp, 2)
+    assert not layer.returning
+    _set_q1(inp, PATIENT.rom_min_rad[0] - 0.001)
+    assert layer.check(inp, 3) is S.FAULT
+
+
+def test_a_return_that_does_not_end_in_time_trips() -> None:
+    from controller.safety import RETURN_TIMEOUT_S
+
+    layer, inp = bring_to(S.OFF, PATIENT, _outside_q1(0.03))
+    assert layer.request("return_to_range", 0)[0]
+    deadline = round(RETURN_TIMEOUT_S * 1000)
+    assert layer.check(inp, deadline) is S.IDLE
+    assert layer.check(inp, deadline + 1) is S.FAULT
+    assert layer.latched & Fault.ROM_LIMIT
+
+
+@pytest.mark.parametrize(
+    ("setup", "needle"),
+    [
+        ("inside", "every joint is inside"),
+        ("idle", "allowed without power only"),
+        ("estop", "e-stop input is pressed"),
+        ("stale", "heartbeat is stale"),
+        ("torque", "torque limit on q2"),
+    ],
+)
+def test_return_to_range_refusals_name_what_is_needed(setup: str, needle: str) -> None:
+    if setup == "inside":
+        layer, inp = bring_to(S.OFF, PATIENT)
+    elif setup == "idle":
+        layer, inp = bring_to(S.IDLE, PATIENT)
+    elif setup == "estop":
+        layer, inp = bring_to(S.ESTOP, PATIENT, _outside_q1())
+        inp.estop_pressed = True
+        layer.check(inp, 1)
+    else:
+        inp = _outside_q1()
+        if setup == "stale":
+            inp.heartbeat_age_s = 0.5
+        else:
+            inp.torque_nm[1] = 30.0
+        layer, inp = bring_to(S.OFF, PATIENT, inp)
+    before = layer.state
+    ok, reason = layer.request("return_to_range", 5)
+    assert not ok and needle in reason, reason
+    assert layer.state is before and not layer.returning
+
+
+def test_power_off_during_a_return_ends_it() -> None:
+    layer, _ = bring_to(S.OFF, PATIENT, _outside_q1())
+    layer.request("return_to_range", 1)
+    assert layer.request("power_off", 2)[0]
+    assert layer.state is S.OFF and not layer.returning
+
+
 def test_power_on_refused_in_fault() -> None:
     layer, _ = bring_to(S.FAULT)
     ok, reason = layer.request("power_on", 1)
@@ -946,6 +1085,10 @@ class SafetyMachine(RuleBasedStateMachine):
             assert previous.name in reason
         if ok and kind == "reset":
             assert self.layer.state is S.OFF
+            self.safe_since_reset = False
+        if ok and kind == "return_to_range":  # a reset that powers on for the return
+            assert previous in (S.OFF, S.FAULT, S.ESTOP) and self.layer.state is S.IDLE
+            assert self.layer.returning
             self.safe_since_reset = False
         self._after(previous)
 

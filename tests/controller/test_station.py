@@ -228,3 +228,41 @@ def test_black_box_keeps_the_last_two_seconds_before_a_trip(sim):
     assert ticks[-1] <= trip_tick + 1
     assert np.all(np.diff(ticks) == 1)
     assert np.all(samples[:, CHANNEL_INDEX["safety_state"]][:-1] == SafetyState.RUNNING)
+
+
+# ----------------------------------------------------------------------- return to range
+def test_return_to_range_brings_a_crept_arm_back_slowly_and_holds_it_inside():
+    from controller.safety import SafetyLimits
+    from controller.station import RETURN_SPEED_RAD_S
+
+    lo = np.deg2rad([-5.0, -20.0, -45.0, 10.0])
+    patient = SafetyLimits(torque_limit_nm=(20.0,) * 4, power_limit_w=250.0, rom_min_rad=tuple(lo))
+    q0 = START.copy()
+    q0[0] = np.deg2rad(-7.0)  # the shoulder sank 2 degrees below the patient's minimum
+    sim = build_simulation(q0_rad=q0, limits=patient, power_on=False)
+    ok, reason = sim.station.handle(CommandKind.POWER_ON, np.array([]), sim.tick_index)
+    assert not ok and "return_to_range" in reason
+    reason = sim.command_or_raise(CommandKind.RETURN_TO_RANGE)
+    assert "q1 (shoulder abduction) from -7.0 deg" in reason
+    assert sim.station.safety.state == SafetyState.IDLE and sim.controller.mode == Mode.POSITION
+    log = sim.run(4000)
+    saf = sim.station.safety
+    assert saf.state == SafetyState.IDLE and saf.latched == Fault.NONE, saf.describe()
+    assert not saf.returning and not sim.station.returning
+    assert sim.controller.mode == Mode.HOLD
+    q1 = log.q_rad[:, 0]
+    # back inside, near the soft wall's inner edge (limit + margin; the hold's impedance leaves
+    # some of the arm's weight as an error), and it stays there
+    margin = patient.soft_wall_margin_rad
+    assert lo[0] + 0.5 * margin <= q1[-1] <= lo[0] + margin + 0.01
+    back = int(np.argmax(q1 >= lo[0]))
+    assert 0 < back < 1500
+    assert np.all(q1[back:] >= lo[0])
+    # slowly: the reference never moves faster than the return speed
+    assert np.max(np.abs(np.diff(log.ref_q_rad[:, 0]))) <= RETURN_SPEED_RAD_S * DT_S + 1e-12
+    assert np.max(np.abs(log.qd_rad_s[:, 0])) < 3 * RETURN_SPEED_RAD_S
+    # the other joints were held where they were
+    assert np.max(np.abs(log.q_rad[:, 1:] - q0[1:])) < 0.01
+    # and trials may follow
+    sim._programs[1] = hold_program(100, pose=sim.controller.state.q_rad.copy())
+    sim.command_or_raise(CommandKind.ARM, 1, int(Mode.POSITION))

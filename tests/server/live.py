@@ -239,6 +239,18 @@ class LiveServer:
             self.post("/status/reset-fault", json={"reason": "server restarted after a crash"})
             wait_for(lambda: self.status()["safety_state"] in ("OFF", "IDLE"), 10.0, "reset")
 
+    def return_to_range(self) -> str:
+        """Bring the arm back inside the patient's range; wait until it holds there."""
+        reason = self.post(
+            "/status/return-to-range", json={"reason": "the shoulder sank while unpowered"}
+        )["reason"]
+        wait_for(
+            lambda: (s := self.status())["safety_state"] == "IDLE" and s["mode"] == "hold",
+            10.0,
+            "the return into range",
+        )
+        return str(reason)
+
     def ready_session(self, code: str) -> str:
         """A session with a fit and a complete don checklist; returns its id."""
         p = self.post("/patients", json={**PATIENT, "code": code})

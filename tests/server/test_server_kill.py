@@ -102,20 +102,31 @@ def test_a_killed_server_loses_under_a_second_and_the_next_one_carries_on(
     )
     events = live.api().get(f"/sessions/{sid}/events").json()["data"]
     assert "trial_interrupted" in [e["kind"] for e in events]
-    # After a reset the next trial runs on the adopted controller, unless the arm crept out of
-    # the patient's range while the power was off: the closed valves trap the oil, but the
-    # vane motors leak (docs/plant.md), so the shoulder sinks under the arm's weight, by about
-    # 5 degrees in the seconds a restart takes on this VM. Then the power-on must be refused,
-    # naming the joint, and no trial may be left behind.
-    live.reset_fault_if_latched()
+    # The next trial runs on the adopted controller. While the power was off the closed valves
+    # trapped the oil, but the vane motors leak (docs/plant.md): the shoulder sinks under the
+    # arm's weight, about 5 degrees in the seconds a restart takes on this VM, and may leave the
+    # patient's range. Then the reset (the creep was recorded in FAULT) or the power-on is
+    # refused, naming the joint and the way out, and the operator brings the arm back inside
+    # (return to range) before the trial.
+    r = live.api().post("/status/reset-fault", json={"reason": "server restarted after a crash"})
+    if r.status_code == 409:
+        detail = r.json()["detail"]
+        assert "range-of-motion stop on q1 (shoulder abduction)" in detail, detail
+        assert "return_to_range" in detail, detail
+        assert "returning q1" in live.return_to_range()
+    else:
+        assert r.status_code == 200, r.text
+        wait_for(lambda: live.status()["safety_state"] in ("OFF", "IDLE"), 10.0, "the reset")
     r = live.api().post(f"/sessions/{sid}/trials", json={"protocol_id": short["id"]})
     if r.status_code == 409 and "range-of-motion stop" in r.json()["detail"]:
         detail = r.json()["detail"]
         assert "POWER_ON refused" in detail and "on q1 (shoulder abduction)" in detail, detail
+        assert "return_to_range" in detail, detail
         listed = live.api().get(f"/sessions/{sid}/trials").json()
         assert [t["id"] for t in listed["data"]] == [first["id"], second["id"]], listed
-        return
-    assert r.status_code == 201, r.text
+        assert "returning q1" in live.return_to_range()
+        r = live.api().post(f"/sessions/{sid}/trials", json={"protocol_id": short["id"]})
+    assert r.status_code == 201, (r.text, live.status(), live.api().get("/status/safety").json())
     third = r.json()
     t3 = wait_for(
         lambda: (t := live.api().get(f"/trials/{third['id']}").json())["status"] != "running" and t,

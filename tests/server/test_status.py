@@ -139,3 +139,25 @@ def test_the_status_says_when_the_controller_is_gone(live: Api, fake: FakeContro
     assert c["supervised"] is False
     r = live.client.post("/api/v1/status/estop", headers=live.as_role("viewer"))
     assert r.status_code == 409 and "no live controller" in r.json()["detail"]
+
+
+def test_return_to_range_is_for_operators_forwarded_audited_and_a_refusal_explained(
+    live: Api, fake: FakeController
+) -> None:
+    body = {"reason": "Shoulder sank below its range after the restart; patient checked."}
+    url = "/api/v1/status/return-to-range"
+    assert live.client.post(url, json=body, headers=live.as_role("viewer")).status_code == 403
+    assert live.client.post(url, json={}, headers=live.as_role("operator")).status_code == 422
+    assert CommandKind.RETURN_TO_RANGE not in fake.received
+    r = live.client.post(url, json=body, headers=live.as_role("operator"))
+    # The stand-in controller refuses it; the server says who refused and why, and audits it.
+    assert r.status_code == 409
+    assert r.json()["detail"] == (
+        "the controller refused the return to range: RETURN_TO_RANGE not allowed in OFF"
+    )
+    assert CommandKind.RETURN_TO_RANGE in fake.received
+    rows = live.client.get(
+        "/api/v1/audit?action=controller.return_to_range", headers=live.as_role("admin")
+    ).json()["data"]
+    assert len(rows) == 1 and rows[0]["reason"] == body["reason"]
+    assert rows[0]["before"]["state"] == "OFF" and rows[0]["after"]["accepted"] is False

@@ -1,4 +1,4 @@
-"""Controller status, safety state, e-stop, fault reset and controller restart.
+"""Controller status, safety state, e-stop, fault reset, return to range and controller restart.
 
 The e-stop is for any logged-in user, is never rate-limited and never waits on a lock of the
 server: it is an ``async`` route whose login check reads the database inline (a reader never
@@ -215,6 +215,56 @@ def reset_fault(
     if not ack.accepted:
         raise HTTPException(
             status_code=409, detail=f"the controller refused the reset: {ack.reason}"
+        )
+    return CommandResult(accepted=True, reason=ack.reason)
+
+
+@router.post(
+    "/return-to-range",
+    response_model=CommandResult,
+    responses=CONFLICT,
+    summary="Bring an arm that crept outside the patient range back inside (operator; audited)",
+)
+def return_to_range(
+    body: ReasonBody, services: ServicesDep, session: SessionDep, user: OperatorUser
+) -> CommandResult:
+    """Power on and slew the joints that are outside the patient's range back inside it.
+
+    For the arm that sank through the motors' leakage while the power was off (after a trip or
+    a server crash): then neither a reset nor a power-on is granted. The controller accepts
+    this only without power (OFF or FAULT), with the e-stop released, a fresh heartbeat and
+    nothing else wrong. It resets what was latched, powers on, and moves each joint that is out
+    at 0.1 rad/s to just inside the range, holding the others; a joint that goes further out,
+    or a return that takes longer than 20 s, trips. Watch the patient while it moves; the
+    e-stop stops it.
+    """
+    snap = _snapshot(services)
+    if services.monitor is None:
+        raise HTTPException(status_code=409, detail="no controller is configured on this server")
+    if not (snap.attached and snap.alive):
+        raise HTTPException(status_code=409, detail="the controller is not connected")
+    before = {"state": snap.safety_state, "faults": list(snap.faults)}
+    try:
+        ack = services.monitor.send(CommandKind.RETURN_TO_RANGE, (), timeout_s=0.5)
+    except (LinkError, TimeoutError) as exc:
+        raise HTTPException(
+            status_code=503, detail=f"the controller did not answer: {exc}"
+        ) from None
+    audit.append(
+        session=session,
+        key=services.audit_key,
+        user=user,
+        action="controller.return_to_range",
+        target_type="controller",
+        target_id=services.settings.station,
+        before=before,
+        after={"accepted": ack.accepted, "reason": ack.reason},
+        reason=body.reason,
+    )
+    session.commit()
+    if not ack.accepted:
+        raise HTTPException(
+            status_code=409, detail=f"the controller refused the return to range: {ack.reason}"
         )
     return CommandResult(accepted=True, reason=ack.reason)
 
