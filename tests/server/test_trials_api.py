@@ -120,13 +120,22 @@ def _finish(api: Api, trial_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
     h = api.as_role("viewer")
     seen: list[float] = []
 
+    answers: list[dict[str, Any]] = []
+
     def done() -> dict[str, Any] | None:
         p = api.client.get(f"/api/v1/trials/{trial_id}/progress", headers=h).json()
         seen.append(p["percent"])
+        answers.append(p)
         return p if p["status"] != "running" else None
 
     _wait(done, timeout_s, "the end of the trial")
-    assert seen == sorted(seen), "progress went backwards"
+    if seen != sorted(seen):
+        i = next(k for k in range(1, len(seen)) if seen[k] < seen[k - 1])
+        trial = api.client.get(f"/api/v1/trials/{trial_id}", headers=h).json()
+        raise AssertionError(
+            f"progress went backwards: {answers[i - 1]} then {answers[i]} "
+            f"(answer {i + 1} of {len(seen)}); the trial: {trial}"
+        )
     return dict(api.client.get(f"/api/v1/trials/{trial_id}", headers=h).json())
 
 
@@ -318,9 +327,12 @@ def test_a_safety_trip_ends_the_trial_is_stored_and_blocks_the_next(live: Api) -
 
 def test_a_controller_stalled_shorter_than_the_grace_does_not_end_the_trial(live: Api) -> None:
     # The controller's process is stopped for real (SIGSTOP) for longer than its beat may be
-    # stale (0.5 s) but within the follower's grace, and shorter than the 1000-tick overrun
-    # streak this fixture allows: the trial must play on and complete, not be recorded as
-    # aborted while the program was still playing.
+    # stale (0.5 s; the follower looks every 50 ms) but within the follower's grace: the trial
+    # must play on and complete, not be recorded as aborted while the program was still
+    # playing. After SIGCONT the loop runs the missed ticks back to back, each of them late,
+    # until it has caught up: about stall / (1 - compute per tick / 1 ms) late ticks. The stall
+    # must keep that under the fixture's 1000-tick overrun streak (the most the safety layer
+    # allows): 0.8 s tripped OVERRUN_STREAK in 5 of 6 runs on a slow day of this VM.
     s = _ready_session(live)
     long = copy.deepcopy(PRBS)
     long["name"] = "stalled prbs"
@@ -331,15 +343,41 @@ def test_a_controller_stalled_shorter_than_the_grace_does_not_end_the_trial(live
         "pid"
     ]
     assert isinstance(pid, int) and pid > 0
-    assert FOLLOW_GRACE_S > 0.8
+    assert FOLLOW_GRACE_S > 0.6
     os.kill(pid, signal.SIGSTOP)
     try:
-        time.sleep(0.8)
+        time.sleep(0.6)
     finally:
         os.kill(pid, signal.SIGCONT)
     t = _finish(live, tid)
     assert t["status"] == "completed", (t["status"], t["reason"], t["trip"])
     assert t["samples_played"] == t["n_samples"]
+
+
+def test_progress_read_before_the_outcome_is_committed_does_not_drop_to_zero(live: Api) -> None:
+    # A progress request whose read of the trial row began before the runner's outcome was
+    # committed, and that looked at the runner after it was stored, once answered "running,
+    # 0 %" for a trial that had played to its end (seen as "progress went backwards").
+    s = _ready_session(live)
+    tid = _start(live, s["id"], _protocol(live, PRBS)["id"]).json()["id"]
+    t = _finish(live, tid)
+    assert t["status"] == "completed", (t["status"], t["reason"], t["trip"])
+    manager = live.services.trials
+    assert manager is not None and manager.active_trial_id() is None
+
+    class StaleRead:
+        """A session whose snapshot predates the commit of the outcome."""
+
+        def get(self, model: type, key: str) -> Any:
+            with live.services.db.reader() as s:
+                row = s.get(model, key)
+                assert row is not None
+                s.expunge(row)
+            row.status, row.samples_played = "running", None
+            return row
+
+    p = manager.progress(session=StaleRead(), trial_id=tid)  # type: ignore[arg-type]
+    assert p.percent == 100.0 and p.samples_played == t["n_samples"]
 
 
 def test_the_session_export_is_a_checksummed_bids_bundle_for_clinicians(live: Api) -> None:
