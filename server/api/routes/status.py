@@ -17,6 +17,7 @@ import logging
 from typing import Any
 
 from fastapi import APIRouter, BackgroundTasks, HTTPException
+from sqlalchemy.orm import Session
 
 from controller.link import CommandKind, LinkError
 from server import __version__
@@ -188,6 +189,26 @@ async def estop(
 def reset_fault(
     body: ReasonBody, services: ServicesDep, session: SessionDep, user: OperatorUser
 ) -> CommandResult:
+    return _audited_command(
+        services, session, user, CommandKind.RESET_FAULT, body.reason, "controller.reset_fault",
+        "the reset",
+    )  # fmt: skip
+
+
+def _audited_command(
+    services: AppServices,
+    session: Session,
+    user: User,
+    kind: CommandKind,
+    reason: str,
+    action: str,
+    what: str,
+) -> CommandResult:
+    """Send a payload-less safety command, audit it with the state before and the answer.
+
+    409 when there is no controller, it is not connected, or it refuses (``what`` names the
+    request in the refusal); 503 when it does not answer in 0.5 s.
+    """
     snap = _snapshot(services)
     if services.monitor is None:
         raise HTTPException(status_code=409, detail="no controller is configured on this server")
@@ -195,7 +216,7 @@ def reset_fault(
         raise HTTPException(status_code=409, detail="the controller is not connected")
     before = {"state": snap.safety_state, "faults": list(snap.faults)}
     try:
-        ack = services.monitor.send(CommandKind.RESET_FAULT, (), timeout_s=0.5)
+        ack = services.monitor.send(kind, (), timeout_s=0.5)
     except (LinkError, TimeoutError) as exc:
         raise HTTPException(
             status_code=503, detail=f"the controller did not answer: {exc}"
@@ -204,18 +225,16 @@ def reset_fault(
         session=session,
         key=services.audit_key,
         user=user,
-        action="controller.reset_fault",
+        action=action,
         target_type="controller",
         target_id=services.settings.station,
         before=before,
         after={"accepted": ack.accepted, "reason": ack.reason},
-        reason=body.reason,
+        reason=reason,
     )
     session.commit()
     if not ack.accepted:
-        raise HTTPException(
-            status_code=409, detail=f"the controller refused the reset: {ack.reason}"
-        )
+        raise HTTPException(status_code=409, detail=f"the controller refused {what}: {ack.reason}")
     return CommandResult(accepted=True, reason=ack.reason)
 
 
@@ -238,35 +257,10 @@ def return_to_range(
     or a return that takes longer than 20 s, trips. Watch the patient while it moves; the
     e-stop stops it.
     """
-    snap = _snapshot(services)
-    if services.monitor is None:
-        raise HTTPException(status_code=409, detail="no controller is configured on this server")
-    if not (snap.attached and snap.alive):
-        raise HTTPException(status_code=409, detail="the controller is not connected")
-    before = {"state": snap.safety_state, "faults": list(snap.faults)}
-    try:
-        ack = services.monitor.send(CommandKind.RETURN_TO_RANGE, (), timeout_s=0.5)
-    except (LinkError, TimeoutError) as exc:
-        raise HTTPException(
-            status_code=503, detail=f"the controller did not answer: {exc}"
-        ) from None
-    audit.append(
-        session=session,
-        key=services.audit_key,
-        user=user,
-        action="controller.return_to_range",
-        target_type="controller",
-        target_id=services.settings.station,
-        before=before,
-        after={"accepted": ack.accepted, "reason": ack.reason},
-        reason=body.reason,
-    )
-    session.commit()
-    if not ack.accepted:
-        raise HTTPException(
-            status_code=409, detail=f"the controller refused the return to range: {ack.reason}"
-        )
-    return CommandResult(accepted=True, reason=ack.reason)
+    return _audited_command(
+        services, session, user, CommandKind.RETURN_TO_RANGE, body.reason,
+        "controller.return_to_range", "the return to range",
+    )  # fmt: skip
 
 
 @router.post(
