@@ -939,9 +939,13 @@ class SafetyLayer:
                 self._note(_I_HEARTBEAT, -1, "heartbeat age", hb, lim.heartbeat_timeout_s)
 
         self._cond = cond
+        trips = _TRIPS_IN_STATE[state]
         if self._returning:
+            # A return is motion the server started and watches: like a program, it trips
+            # when the server's heartbeat goes stale.
+            trips |= _HEARTBEAT
             self._follow_return()
-        new = cond & _TRIPS_IN_STATE[state] & ~self._latched
+        new = cond & trips & ~self._latched
         if new:
             self._trip(new, tick)
         elif cond & _ESTOP and state is not SafetyState.ESTOP:
@@ -1402,7 +1406,7 @@ class SafetyLayer:
             )
         outside = self._joints_outside()
         if not outside:
-            then = "reset, then power_on" if st is SafetyState.FAULT else "power_on"
+            then = "power_on" if st is SafetyState.OFF else "reset, then power_on"
             return False, (
                 f"{kind} refused in {st.name}: every joint is inside the patient range; {then}"
             )

@@ -381,6 +381,7 @@ class Station:
             if ctl.mode != Mode.OFF:
                 ctl.set_mode(Mode.OFF)
             self.program = None
+            self.returning = False
         elif state == SafetyState.IDLE:
             if self.safety.returning and not self.returning:
                 self._begin_return()
@@ -465,11 +466,11 @@ class Station:
         elif self.returning:
             # The safety layer ends the return once every joint is inside the range; the
             # reference goes on to its target, just inside the soft walls, and holds there.
-            if state is SafetyState.IDLE and ctl.mode == Mode.POSITION and self._slew_return():
-                pass
-            else:  # at the target, another idle mode chosen, or the power went off
+            tracking = state is SafetyState.IDLE and ctl.mode == Mode.POSITION
+            if not (tracking and self._slew_return()):
+                # at the target, another idle mode chosen, or the power went off
                 self.returning = False
-                if state is SafetyState.IDLE and ctl.mode == Mode.POSITION:
+                if tracking:
                     ctl.set_mode(Mode.HOLD)
                     ctl.ref_q_rad[:] = self._return_target  # hold the target: no step
         if state in _POWERED_STATES:

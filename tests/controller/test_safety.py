@@ -231,6 +231,18 @@ def test_return_to_range_refusals_name_what_is_needed(setup: str, needle: str) -
     assert layer.state is before and not layer.returning
 
 
+def test_a_return_trips_when_the_server_heartbeat_goes_stale() -> None:
+    layer, inp = bring_to(S.OFF, PATIENT, _outside_q1())
+    assert layer.request("return_to_range", 1)[0]
+    inp.heartbeat_age_s = 0.5
+    assert layer.check(inp, 2) is S.FAULT
+    assert layer.latched == Fault.HEARTBEAT_LOST
+    # in IDLE without a return a stale heartbeat trips nothing (docs/safety.md)
+    layer, inp = bring_to(S.IDLE, PATIENT)
+    inp.heartbeat_age_s = 0.5
+    assert layer.check(inp, 1) is S.IDLE
+
+
 def test_power_off_during_a_return_ends_it() -> None:
     layer, _ = bring_to(S.OFF, PATIENT, _outside_q1())
     layer.request("return_to_range", 1)
