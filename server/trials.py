@@ -115,6 +115,10 @@ class TrialRunner:
         self._stop_requested = ""
         self._thread: threading.Thread | None = None
         self.started_tick = 0
+        # The newest tick seen once START was acknowledged. The ack is written inside the tick
+        # that handles START, before that tick's sample is published: a sample up to this tick
+        # may still say ARMED, and must not be taken for the end of the program.
+        self._start_seen_tick = 0
 
     # ------------------------------------------------------------------ start
     def _command(self, kind: CommandKind, payload: list[float] | None = None) -> Ack:
@@ -158,6 +162,7 @@ class TrialRunner:
                 stop_when=self._program_over,
             )
             self._command(CommandKind.START)
+            self._start_seen_tick = self.client.controller_tick
         except TrialStartError:
             self._back_to_idle()
             raise
@@ -182,7 +187,7 @@ class TrialRunner:
     def _program_over(self, ticks: np.ndarray, samples: np.ndarray) -> bool:
         """The recorder's end condition: the program is no longer running."""
         state = samples[-1, self._i_state]
-        return bool(int(state) != SafetyState.RUNNING and ticks[-1] > self.started_tick + 1)
+        return bool(int(state) != SafetyState.RUNNING and ticks[-1] > self._start_seen_tick + 1)
 
     def _follow(self) -> None:
         assert self.recorder is not None

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.link import CommandKind, LinkClient
+from controller.link import Ack, CommandKind, LinkClient
 from controller.protocol import Block, Protocol, compile_protocol
 from controller.safety import SafetyLimits
 from server.recording import read_recording
@@ -130,6 +130,36 @@ def test_a_trial_plays_records_every_sample_and_completes(station: Station, tmp_
     ref = rec.channels["ref_tau_q4"][running]
     np.testing.assert_allclose(ref, prog.ref_torque_nm[:, 3].astype(np.float32), atol=1e-6)
     assert runner.progress()["percent"] == 100.0
+
+
+def test_samples_from_before_the_start_are_not_taken_for_the_end_of_the_program(
+    station: Station, tmp_path: Path
+) -> None:
+    # The START ack is written inside the tick that handles it, before that tick's sample is
+    # published. A recorder that drained the ring right after the ack could end its batch on
+    # a sample that still said ARMED, a few ticks after the one taken at ARM, and that once
+    # ended the trial at its start ("failed": the program played on unrecorded).
+    from controller.safety import SafetyState
+
+    def slow_start(kind: CommandKind, payload: list[float], timeout_s: float) -> Ack:
+        if kind == CommandKind.START:
+            time.sleep(0.005)  # a loaded server: START leaves some ticks after ARM
+        return station.send(kind, payload, timeout_s)
+
+    prog = torque_program()
+    runner = TrialRunner(
+        station.client, slow_start, prog, SafetyLimits(), tmp_path / "t.arrows", "t"
+    )
+    runner.start()
+    names = station.client.channel_names
+    before_start = np.arange(runner.started_tick + 1, runner._start_seen_tick + 1)
+    assert before_start.size >= 3
+    samples = np.zeros((before_start.size, len(names)))
+    samples[:, names.index("safety_state")] = SafetyState.ARMED
+    assert not runner._program_over(before_start, samples)
+    result = runner.wait(30.0)
+    assert result is not None and result.status == "completed", result
+    assert result.samples_played == prog.n_samples
 
 
 def test_a_position_trial_refused_far_from_the_arm_leaves_nothing_playing(
