@@ -278,18 +278,28 @@ class TrialRecorder:
         return self._done.wait(timeout_s)
 
     def _finish(self) -> None:
-        with self._lock:
-            if self._writer is not None:
-                self._write_pending()
-                self._writer.close()
-                self._writer = None
-                self._file.flush()
-                os.fsync(self._file.fileno())
-                self._file.close()
-                self.stats.bytes = self.path.stat().st_size
-                self.stats.sha256 = sha256_file(self.path)
-                self.stats.complete = self.stats.error is None
-        self._done.set()
+        try:
+            with self._lock:
+                writer = self._writer
+                if writer is not None:
+                    try:
+                        self._write_pending()
+                        writer.close()
+                        self._file.flush()
+                        os.fsync(self._file.fileno())
+                    finally:
+                        self._writer = None
+                        self._file.close()
+                    self.stats.bytes = self.path.stat().st_size
+                    self.stats.sha256 = sha256_file(self.path)
+                    self.stats.complete = self.stats.error is None
+        except Exception as exc:  # the file could not be closed: say so, and end anyway
+            log.exception("recorder %s could not finish its file", self.trial_id)
+            if self.stats.error is None:
+                self.stats.error = f"{type(exc).__name__}: {exc}"
+            self.stats.complete = False
+        finally:
+            self._done.set()  # whoever waits for the recorder must never wait forever
 
 
 @dataclass

@@ -193,6 +193,7 @@ class TrialRunner:
         assert self.recorder is not None
         rec = self.recorder
         silent_since: float | None = None
+        gave_up = False
         while not rec.wait(0.05):
             # A silence shorter than the grace is a stall (of this VM, of the controller's
             # process, of this one), not the end: the program plays on and the recorder
@@ -206,6 +207,7 @@ class TrialRunner:
                 silent_since = now
             elif now - silent_since > FOLLOW_GRACE_S:
                 rec.stop()
+                gave_up = True
                 break
         stats = rec.stop()
         got = self.client.newest(self._last)
@@ -216,12 +218,18 @@ class TrialRunner:
         n = self.program.n_samples
         if not self.client.controller_alive(timeout_s=0.5):
             status, reason = "failed", "the controller stopped during the trial"
-        elif state is SafetyState.RUNNING:
-            # Only after a silence longer than the grace: the program may still be playing.
+        elif state is SafetyState.RUNNING and gave_up:
+            # After a silence longer than the grace: the program may still be playing.
             status = "failed"
             reason = (
                 f"the controller's telemetry was silent for more than {FOLLOW_GRACE_S:g} s "
                 "during the trial; the program may have played on unrecorded"
+            )
+        elif state is SafetyState.RUNNING:
+            status = "failed"
+            reason = (
+                "the recording ended while the program was still playing "
+                f"({stats.error or 'no recorder error'}); it may have played on unrecorded"
             )
         elif state in (SafetyState.FAULT, SafetyState.ESTOP):
             status = "tripped"

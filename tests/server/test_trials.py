@@ -162,6 +162,25 @@ def test_samples_from_before_the_start_are_not_taken_for_the_end_of_the_program(
     assert result.samples_played == prog.n_samples
 
 
+def test_a_recording_that_breaks_mid_trial_fails_the_trial_and_says_why(
+    station: Station, tmp_path: Path
+) -> None:
+    prog = torque_program()
+    runner = TrialRunner(
+        station.client, station.send, prog, SafetyLimits(), tmp_path / "t.arrows", "t"
+    )
+    runner.start()
+    assert runner.recorder is not None
+    runner.recorder._file.close()  # the disk went away under the recorder
+    result = runner.wait(30.0)
+    try:
+        assert result is not None and result.status == "failed", result
+        assert result.reason.startswith("the recording ended while the program was still playing")
+        assert "ValueError" in result.reason and "silent" not in result.reason
+    finally:
+        station.send(CommandKind.STOP, [], 1.0)
+
+
 def test_a_position_trial_refused_far_from_the_arm_leaves_nothing_playing(
     station: Station, tmp_path: Path
 ) -> None:
