@@ -21,7 +21,7 @@ from server import __version__
 from server.api.allow import AllowHeaderMiddleware
 from server.api.deps import annotate_roles
 from server.api.errors import install_error_handlers
-from server.api.main import api_router
+from server.api.main import API_PREFIX, api_routers
 from server.core.config import Settings
 from server.services import AppServices, build_services, default_controller_command
 
@@ -121,7 +121,8 @@ def create_app(
     )
     app.state.services = svc
     install_error_handlers(app)
-    app.include_router(api_router, prefix="/api/v1")
+    for router in api_routers:
+        app.include_router(router, prefix=API_PREFIX)
     annotate_roles(app)
     app.add_middleware(AllowHeaderMiddleware, openapi=app.openapi)
     return app

@@ -56,6 +56,7 @@ class AuthCache:
         self._ttl_s = ttl_s
         self._max = max_entries
         self._entries: dict[str, tuple[float, Any]] = {}
+        self._touched: dict[str, float] = {}  # login id -> when its idle clock was last advanced
         self._lock = threading.Lock()
 
     def get(self, key: str) -> Any:
@@ -72,10 +73,26 @@ class AuthCache:
                 self._entries.clear()
             self._entries[key] = (time.monotonic() + self._ttl_s, value)
 
+    def claim_touch(self, auth_id: str, every_s: float) -> bool:
+        """Whether this request should advance ``auth_id``'s idle clock: True at most once per
+        ``every_s`` per login. A cached login keeps its old ``last_seen_at`` until the entry
+        expires, so without the claim every request of that window (hundreds under load) would
+        queue its own write."""
+        now = time.monotonic()
+        with self._lock:
+            last = self._touched.get(auth_id)
+            if last is not None and now - last < every_s:
+                return False
+            if len(self._touched) >= self._max:
+                self._touched.clear()
+            self._touched[auth_id] = now
+            return True
+
     def clear(self) -> None:
         """Forget everything (after a logout, a password or user change)."""
         with self._lock:
             self._entries.clear()
+            self._touched.clear()
 
 
 @dataclass

@@ -5,7 +5,8 @@ or the browser session cookie (``limpact_session``, from ``POST /api/v1/auth/log
 sessions have an idle and an absolute timeout; state-changing requests authenticated by the
 cookie must carry the session's CSRF token in ``X-CSRF-Token`` (403 otherwise). The token is
 looked up with a read-only session, so authentication never waits on a writer; the idle clock
-is advanced (at most once a minute) after the response, in the background.
+is advanced (at most once a minute per login, :meth:`AuthCache.claim_touch`) after the response,
+in the background.
 
 Roles: ``ViewerUser``, ``OperatorUser``, ``ClinicianUser`` and ``AdminUser`` answer 401 without
 a valid login and 403 below the role. The lowest role of each route is found from these
@@ -168,7 +169,7 @@ async def get_principal(
     if found is None:
         found = await run_in_threadpool(_look_up, services, token, key)
     principal, stale = _admit(request, services, found, via)
-    if stale:
+    if stale and services.auth_cache.claim_touch(principal.auth_id, _TOUCH_EVERY_S):
         background.add_task(_touch, services, principal.auth_id)
     return principal
 
@@ -188,7 +189,7 @@ async def get_principal_now(
     if found is None:
         found = _look_up(services, token, key)
     principal, stale = _admit(request, services, found, via)
-    if stale:
+    if stale and services.auth_cache.claim_touch(principal.auth_id, _TOUCH_EVERY_S):
         background.add_task(_touch, services, principal.auth_id)
     return principal
 

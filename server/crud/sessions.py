@@ -7,8 +7,10 @@ fault (state not FAULT or ESTOP). :func:`readiness` says which of these block.
 
 from __future__ import annotations
 
+import datetime as dt
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -304,7 +306,37 @@ def delete_session(
     )
 
 
-def _latest(cls: list[Checklist], kind: str) -> Checklist | None:
+class _ChecklistTimes(Protocol):
+    """What readiness needs of a checklist: a row of :func:`_checklist_times` or a Checklist."""
+
+    @property
+    def id(self) -> str: ...
+    @property
+    def kind(self) -> str: ...
+    @property
+    def started_at(self) -> dt.datetime: ...
+    @property
+    def completed_at(self) -> dt.datetime | None: ...
+
+
+def _checklist_times(session: Session, session_ids: list[str]) -> dict[str, list[_ChecklistTimes]]:
+    """The checklists of these sessions, as the four columns readiness reads (no ORM objects)."""
+    out: dict[str, list[_ChecklistTimes]] = {}
+    rows = session.execute(
+        select(
+            Checklist.session_id,
+            Checklist.id,
+            Checklist.kind,
+            Checklist.started_at,
+            Checklist.completed_at,
+        ).where(Checklist.session_id.in_(session_ids))
+    ).all()
+    for row in rows:
+        out.setdefault(row.session_id, []).append(row)
+    return out
+
+
+def _latest(cls: Sequence[_ChecklistTimes], kind: str) -> _ChecklistTimes | None:
     """The newest checklist of ``kind`` (ties: the smallest id), as ``_latest_checklist``."""
     of_kind = [c for c in cls if c.kind == kind]
     if not of_kind:
@@ -314,7 +346,7 @@ def _latest(cls: list[Checklist], kind: str) -> Checklist | None:
 
 
 def _readiness(
-    status: str, fit: bool, checklists: list[Checklist], controller: ControllerView
+    status: str, fit: bool, checklists: Sequence[_ChecklistTimes], controller: ControllerView
 ) -> Readiness:
     don, doff = _latest(checklists, "don"), _latest(checklists, "doff")
     don_ok = (
@@ -351,50 +383,40 @@ def readiness(
         session.execute(select(Fit.id).where(Fit.session_id == clinical.id).limit(1)).first()
         is not None
     )
-    cls = list(
-        session.execute(select(Checklist).where(Checklist.session_id == clinical.id)).scalars()
-    )
+    cls = _checklist_times(session, [clinical.id]).get(clinical.id, [])
     return _readiness(clinical.status, fit, cls, controller)
 
 
 def session_publics(
     *, session: Session, rows: list[ClinicalSession], controller: ControllerView
 ) -> list[SessionPublic]:
-    """The API views of several sessions, with four queries whatever their number."""
+    """The API views of several sessions, with two queries whatever their number."""
     if not rows:
         return []
     ids = [r.id for r in rows]
-    patient_ids = sorted({r.patient_id for r in rows})
-    operator_ids = sorted({r.operator_id for r in rows})
-    codes = {
-        pid: code
-        for pid, code in session.execute(
-            select(Patient.id, Patient.code).where(Patient.id.in_(patient_ids))
+    fitted = select(Fit.id).where(Fit.session_id == ClinicalSession.id).exists()
+    facts = {
+        sid: (code, name, bool(has_fit))
+        for sid, code, name, has_fit in session.execute(
+            select(ClinicalSession.id, Patient.code, User.username, fitted)
+            .join(Patient, Patient.id == ClinicalSession.patient_id)
+            .join(User, User.id == ClinicalSession.operator_id)
+            .where(ClinicalSession.id.in_(ids))
         ).all()
     }
-    names = {
-        uid: name
-        for uid, name in session.execute(
-            select(User.id, User.username).where(User.id.in_(operator_ids))
-        ).all()
-    }
-    fitted = set(
-        session.execute(select(Fit.session_id).where(Fit.session_id.in_(ids)).distinct()).scalars()
-    )
-    by_session: dict[str, list[Checklist]] = {}
-    for cl in session.execute(select(Checklist).where(Checklist.session_id.in_(ids))).scalars():
-        by_session.setdefault(cl.session_id, []).append(cl)
+    by_session = _checklist_times(session, ids)
     out = []
     for c in rows:
-        ready = _readiness(c.status, c.id in fitted, by_session.get(c.id, []), controller)
+        code, name, has_fit = facts[c.id]
+        ready = _readiness(c.status, has_fit, by_session.get(c.id, []), controller)
         state = "closed" if c.status != "open" else ("ready" if ready.ready else ready.blocking[0])
         out.append(
             SessionPublic(
                 id=c.id,
                 patient_id=c.patient_id,
-                patient_code=codes[c.patient_id],
+                patient_code=code,
                 operator_id=c.operator_id,
-                operator_username=names[c.operator_id],
+                operator_username=name,
                 station=c.station,
                 status="open" if c.status == "open" else "closed",
                 state=state,

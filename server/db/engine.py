@@ -11,6 +11,13 @@ SQLAlchemy documentation recommends for SQLite.
 
 PostgreSQL needs nothing of that: readers do not block, and the audit append locks the head row
 with ``SELECT ... FOR UPDATE``.
+
+The pool keeps as many connections as requests can query at once (the worker-thread pool's 40
+threads; a request holds its connection until its response is sent). A smaller pool closed
+and reopened a connection for about every second request once more than its size were in
+flight (measured: 157 connects in 320 requests at 32 at once, with a pool of 10), and opening a
+SQLite connection with its pragmas costs more than the read it serves: the queue then grew on
+itself.
 """
 
 from __future__ import annotations
@@ -22,9 +29,11 @@ from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-__all__ = ["Database", "make_engine"]
+__all__ = ["POOL_OVERFLOW", "POOL_SIZE", "Database", "make_engine"]
 
 _SQLITE_BUSY_TIMEOUT_MS = 10_000
+POOL_SIZE = 40  # connections kept open: the worker threads that can query at once
+POOL_OVERFLOW = 20  # opened beyond that under a burst, closed when returned
 
 
 def make_engine(url: str) -> Engine:
@@ -33,8 +42,8 @@ def make_engine(url: str) -> Engine:
         engine = create_engine(
             url,
             connect_args={"check_same_thread": False, "timeout": _SQLITE_BUSY_TIMEOUT_MS / 1e3},
-            pool_size=10,
-            max_overflow=30,
+            pool_size=POOL_SIZE,
+            max_overflow=POOL_OVERFLOW,
         )
 
         @event.listens_for(engine, "connect")
@@ -53,7 +62,7 @@ def make_engine(url: str) -> Engine:
             conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
         return engine
-    return create_engine(url, pool_size=10, max_overflow=30, pool_pre_ping=True)
+    return create_engine(url, pool_size=POOL_SIZE, max_overflow=POOL_OVERFLOW, pool_pre_ping=True)
 
 
 @dataclass

@@ -8,7 +8,7 @@ import stat
 from pathlib import Path
 
 import pytest
-from sqlalchemy import update
+from sqlalchemy import select, update
 
 from server.core.config import InsecureSecretError, Settings, load_or_create_secret
 from server.core.ratelimit import LoginRateLimiter
@@ -178,3 +178,35 @@ def test_settings_come_from_the_environment(
     assert s.sqlalchemy_url == f"sqlite:///{(tmp_path / 'env-dir' / 'limpact.db').resolve()}"
     monkeypatch.setenv("LIMPACT_DATABASE_URL", "postgresql://u:p@127.0.0.1:5432/x")
     assert Settings().sqlalchemy_url == "postgresql+psycopg://u:p@127.0.0.1:5432/x"
+
+
+def test_a_stale_login_advances_its_idle_clock_once_not_once_per_request(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The cached login keeps its old last_seen_at until the cache entry expires; every request
+    of that window used to queue its own write (BEGIN IMMEDIATE, fsync), hundreds under load."""
+    from server.api import deps
+
+    user = api.user("viewer")
+    headers = api.token(user)
+    with api.services.db.writer() as s:
+        then = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=120)
+        s.execute(update(AuthSession).values(last_seen_at=then))
+        s.commit()
+    api.services.auth_cache.clear()
+    touched: list[str] = []
+    real_touch = deps._touch
+
+    def counted_touch(services: object, auth_id: str) -> None:
+        touched.append(auth_id)
+        real_touch(services, auth_id)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(deps, "_touch", counted_touch)
+    for _ in range(20):
+        assert api.client.get("/api/v1/auth/me", headers=headers).status_code == 200
+    assert len(touched) == 1
+    with api.services.db.reader() as s:
+        seen = s.execute(
+            select(AuthSession.last_seen_at).where(AuthSession.user_id == user.id)
+        ).scalar_one()
+    assert seen > then + dt.timedelta(seconds=60)  # the one touch was written

@@ -89,3 +89,36 @@ def test_concurrent_appends_form_one_valid_chain(db_url: str) -> None:
         assert report.rows == 40 and report.head_seq == 40
     finally:
         db.close()
+
+
+def test_the_pool_keeps_a_connection_per_worker_thread(db_url: str) -> None:
+    """32 readers at once, twice: the second round reuses the first round's connections. With
+    the old pool of 10, 22 of them were closed and opened again every round, and a new SQLite
+    connection with its pragmas costs more than the read it serves."""
+    from sqlalchemy import event
+
+    db = Database.open(db_url)
+    opened: list[int] = []
+    event.listen(db.engine, "connect", lambda *_: opened.append(1))
+    try:
+
+        def round_of(n: int) -> int:
+            before = len(opened)
+            barrier = threading.Barrier(n)
+
+            def read() -> None:
+                with db.reader() as s:
+                    s.execute(text("SELECT 1")).all()
+                    barrier.wait(timeout=30)  # all n hold a connection at once
+
+            threads = [threading.Thread(target=read) for _ in range(n)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(timeout=60)
+            return len(opened) - before
+
+        assert round_of(32) == 32
+        assert round_of(32) == 0
+    finally:
+        db.close()

@@ -7,17 +7,18 @@ import json
 import re
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import Query
 from pydantic import BeforeValidator, StringConstraints
 
 from server.api.deps import ClinicianUser, ServicesDep, SessionDep
 from server.api.responses import AUTH, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.domain import audit
 from server.schemas.audit import AuditEntryPublic, AuditPage, AuditProblemPublic, AuditVerifyPublic
 
 __all__ = ["router"]
 
-router = APIRouter(prefix="/audit", tags=["audit"], responses=responses(AUTH, UNAVAILABLE))
+router = api_router(prefix="/audit", tags=["audit"], responses=responses(AUTH, UNAVAILABLE))
 
 
 def _iso_only(value: object) -> object:

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Form, HTTPException, Request, Response
+from fastapi import Form, HTTPException, Request, Response
 from sqlalchemy.orm import Session
 
 from server.api.deps import SESSION_COOKIE, CurrentPrincipal, CurrentUser, ServicesDep, SessionDep
 from server.api.responses import AUTH, RATE_LIMITED, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.core.errors import InvalidError
 from server.crud import auth as auth_crud
 from server.crud import users as users_crud
@@ -26,7 +27,7 @@ from server.services import AppServices
 
 __all__ = ["router"]
 
-router = APIRouter(prefix="/auth", tags=["auth"])
+router = api_router(prefix="/auth", tags=["auth"])
 
 
 def _client(request: Request) -> str:

@@ -5,10 +5,11 @@ from __future__ import annotations
 import uuid
 from typing import Annotated
 
-from fastapi import APIRouter, Path
+from fastapi import Path
 
 from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.crud import checklists as crud
 from server.crud import sessions as sessions_crud
 from server.domain.checklists import TEMPLATES
@@ -24,7 +25,7 @@ from server.schemas.checklist import (
 
 __all__ = ["router"]
 
-router = APIRouter(tags=["checklists"], responses=responses(AUTH, UNAVAILABLE))
+router = api_router(tags=["checklists"], responses=responses(AUTH, UNAVAILABLE))
 StepKey = Annotated[str, Path(pattern=r"^[a-z_]{1,40}$", description="the step's key")]
 
 

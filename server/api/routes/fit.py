@@ -5,10 +5,11 @@ from __future__ import annotations
 import uuid
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import Query
 
 from server.api.deps import OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.crud import fits as crud
 from server.crud import patients as patients_crud
 from server.crud import sessions as sessions_crud
@@ -16,7 +17,7 @@ from server.schemas.fit import FitCreate, FitPublic, FitsPublic
 
 __all__ = ["router"]
 
-router = APIRouter(tags=["fit"], responses=responses(AUTH, UNAVAILABLE))
+router = api_router(tags=["fit"], responses=responses(AUTH, UNAVAILABLE))
 
 
 @router.post(

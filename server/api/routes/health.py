@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
 from sqlalchemy import text
 
 from server import __version__
 from server.api.deps import ServicesDep
 from server.api.responses import UNAVAILABLE
+from server.api.routing import api_router
 from server.schemas.status import HealthPublic
 
 __all__ = ["router"]
 
-router = APIRouter(tags=["health"])
+router = api_router(tags=["health"])
 
 
 @router.get("/health", response_model=HealthPublic, responses=UNAVAILABLE, summary="Ready to serve")

@@ -5,18 +5,19 @@ from __future__ import annotations
 import uuid
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import Query, Response, status
 from pydantic import StringConstraints
 
 from server.api.deps import ClinicianUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.crud import patients as crud
 from server.schemas.common import NO_CONTROL_CHARS
 from server.schemas.patient import PatientCreate, PatientPublic, PatientsPublic, PatientUpdate
 
 __all__ = ["router"]
 
-router = APIRouter(prefix="/patients", tags=["patients"], responses=responses(AUTH, UNAVAILABLE))
+router = api_router(prefix="/patients", tags=["patients"], responses=responses(AUTH, UNAVAILABLE))
 
 SearchText = Annotated[str, StringConstraints(max_length=100, pattern=NO_CONTROL_CHARS)]
 

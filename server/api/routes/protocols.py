@@ -6,10 +6,11 @@ from __future__ import annotations
 import uuid
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Response
+from fastapi import Query, Response
 
 from server.api.deps import OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.core.errors import ConflictError, NotFoundError
 from server.crud import fits as fits_crud
 from server.crud import protocols as crud
@@ -29,7 +30,7 @@ from server.schemas.protocol import (
 
 __all__ = ["router"]
 
-router = APIRouter(prefix="/protocols", tags=["protocols"], responses=responses(AUTH, UNAVAILABLE))
+router = api_router(prefix="/protocols", tags=["protocols"], responses=responses(AUTH, UNAVAILABLE))
 
 _INVALID: dict[int | str, dict[str, Any]] = {
     422: {

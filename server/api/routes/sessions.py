@@ -6,11 +6,12 @@ from __future__ import annotations
 import uuid
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import Query, Response, status
 from pydantic import StringConstraints
 
 from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.crud import sessions as crud
 from server.domain import audit
 from server.schemas.common import NO_CONTROL_CHARS
@@ -29,7 +30,7 @@ from server.services import AppServices
 
 __all__ = ["controller_view", "router"]
 
-router = APIRouter(prefix="/sessions", tags=["sessions"], responses=responses(AUTH, UNAVAILABLE))
+router = api_router(prefix="/sessions", tags=["sessions"], responses=responses(AUTH, UNAVAILABLE))
 ReasonQuery = Annotated[str, StringConstraints(max_length=1000, pattern=NO_CONTROL_CHARS)]
 
 

@@ -16,7 +16,7 @@ import concurrent.futures
 import logging
 from typing import Any
 
-from fastapi import APIRouter, BackgroundTasks, HTTPException
+from fastapi import BackgroundTasks, HTTPException
 from sqlalchemy.orm import Session
 
 from controller.link import CommandKind, LinkError
@@ -29,6 +29,7 @@ from server.api.deps import (
     ViewerUser,
 )
 from server.api.responses import AUTH, CONFLICT, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.db.models import User
 from server.domain import audit
 from server.schemas.status import (
@@ -48,7 +49,7 @@ from server.station import StationSnapshot
 __all__ = ["controller_status", "router"]
 
 logger = logging.getLogger(__name__)
-router = APIRouter(prefix="/status", tags=["status"], responses=responses(AUTH, UNAVAILABLE))
+router = api_router(prefix="/status", tags=["status"], responses=responses(AUTH, UNAVAILABLE))
 _ESTOP_EXECUTOR = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="estop")
 
 

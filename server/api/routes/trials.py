@@ -8,12 +8,13 @@ import uuid
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, BackgroundTasks, Query
+from fastapi import BackgroundTasks, Query
 from fastapi.responses import FileResponse
 from sqlalchemy import func, select
 
 from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.core.errors import ConflictError, InvalidError, NotFoundError
 from server.crud import sessions as sessions_crud
 from server.db.models import Protocol, Trial, utcnow
@@ -32,7 +33,7 @@ from server.trial_manager import TrialManager, recorded_progress, trial_public
 
 __all__ = ["router"]
 
-router = APIRouter(tags=["trials"], responses=responses(AUTH, UNAVAILABLE))
+router = api_router(tags=["trials"], responses=responses(AUTH, UNAVAILABLE))
 
 
 def _manager(services: AppServices) -> TrialManager:

@@ -5,16 +5,17 @@ from __future__ import annotations
 import uuid
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import Query
 
 from server.api.deps import AdminUser, ServicesDep, SessionDep
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.api.routing import api_router
 from server.crud import users as users_crud
 from server.schemas.user import UserCreate, UserPublic, UsersPublic, UserUpdate
 
 __all__ = ["router"]
 
-router = APIRouter(prefix="/users", tags=["users"], responses=responses(AUTH, UNAVAILABLE))
+router = api_router(prefix="/users", tags=["users"], responses=responses(AUTH, UNAVAILABLE))
 
 
 @router.get("", response_model=UsersPublic, summary="List users")

@@ -1,0 +1,118 @@
+"""What a read costs the server: one worker-thread hop per request, and the sessions' views in a
+number of queries that does not grow with the number of sessions."""
+
+from __future__ import annotations
+
+import inspect
+import threading
+from typing import Any
+
+import pytest
+from fastapi import Depends, FastAPI, HTTPException
+from fastapi.testclient import TestClient
+from pydantic import BaseModel
+from sqlalchemy import event
+
+from server.api import routing
+from server.api.deps import _api_routes
+from server.api.main import api_routers
+from server.crud import sessions as sessions_crud
+from tests.server.conftest import FIT, Api
+
+
+class _Out(BaseModel):
+    thread: int
+
+
+def _counted(monkeypatch: pytest.MonkeyPatch, module: Any, calls: list[str], name: str) -> None:
+    real = module.run_in_threadpool
+
+    async def counted(func: Any, *args: Any, **kwargs: Any) -> Any:
+        calls.append(name)
+        return await real(func, *args, **kwargs)
+
+    monkeypatch.setattr(module, "run_in_threadpool", counted)
+
+
+def test_a_plain_endpoint_takes_one_worker_hop_and_its_response_is_checked_on_the_loop(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import fastapi.routing
+
+    loop_thread: list[int] = []
+
+    async def on_loop() -> None:
+        loop_thread.append(threading.get_ident())
+
+    router = routing.api_router()
+
+    @router.get("/work", response_model=_Out)
+    def work(_: None = Depends(on_loop)) -> _Out:
+        return _Out(thread=threading.get_ident())
+
+    @router.get("/refuse")
+    def refuse() -> None:
+        raise HTTPException(status_code=409, detail="not now")
+
+    app = FastAPI()
+    app.include_router(router)
+    calls: list[str] = []
+    _counted(monkeypatch, routing, calls, "ours")
+    _counted(monkeypatch, fastapi.routing, calls, "fastapi's")
+    with TestClient(app) as client:
+        r = client.get("/work")
+        assert r.status_code == 200
+        # The endpoint ran off the event loop, and FastAPI hopped to no thread of its own (with
+        # a plain APIRouter it hops twice: the endpoint, then the response validation).
+        assert r.json()["thread"] != loop_thread[0]
+        assert calls == ["ours"]
+        r = client.get("/refuse")
+        assert r.status_code == 409 and r.json()["detail"] == "not now"
+
+
+def test_every_api_route_is_a_worker_thread_route() -> None:
+    routes = [r for router in api_routers for r in _api_routes(router.routes)]
+    assert len(routes) > 40
+    plain = 0
+    for route in routes:
+        assert isinstance(route, routing.WorkerThreadRoute), route.path
+        assert inspect.iscoroutinefunction(route.endpoint), route.path
+        plain += not inspect.iscoroutinefunction(inspect.unwrap(route.endpoint))
+    assert plain > 30  # most endpoints are plain functions, run on a worker thread
+
+
+def test_session_views_take_the_same_queries_for_one_session_as_for_many(api: Api) -> None:
+    sessions = [api.session() for _ in range(5)]
+    fit = api.client.post(
+        f"/api/v1/sessions/{sessions[0]['id']}/fit", json=FIT, headers=api.as_role("operator")
+    )
+    assert fit.status_code == 201, fit.text
+    statements: list[str] = []
+
+    def count(_conn: Any, _cursor: Any, statement: str, *_: Any) -> None:
+        if statement.lstrip().upper().startswith("SELECT"):
+            statements.append(statement)
+
+    event.listen(api.services.db.engine, "before_cursor_execute", count)
+    view = sessions_crud.ControllerView.unknown()  # as the routes see it here (no monitor)
+    try:
+        with api.services.db.reader() as s:
+            rows, _ = sessions_crud.list_sessions(session=s, limit=1)
+            statements.clear()
+            one = sessions_crud.session_publics(session=s, rows=rows, controller=view)
+            for_one = len(statements)
+            rows, _ = sessions_crud.list_sessions(session=s, limit=50)
+            statements.clear()
+            many = sessions_crud.session_publics(session=s, rows=rows, controller=view)
+            for_many = len(statements)
+    finally:
+        event.remove(api.services.db.engine, "before_cursor_execute", count)
+    assert len(one) == 1 and len(many) == 5
+    assert for_one == for_many == 2
+    # ... and the views say what the single-session route says.
+    headers = api.as_role("viewer")
+    for view_of in many:
+        r = api.client.get(f"/api/v1/sessions/{view_of.id}", headers=headers)
+        assert r.json() == view_of.model_dump(mode="json")
+    fitted = {v.id: v.readiness.fit_recorded for v in many}
+    assert fitted == {s["id"]: s["id"] == sessions[0]["id"] for s in sessions}
