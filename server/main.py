@@ -19,7 +19,7 @@ from fastapi import FastAPI
 
 from server import __version__
 from server.api.allow import AllowHeaderMiddleware
-from server.api.deps import annotate_roles
+from server.api.deps import CloseSessionsMiddleware, annotate_roles
 from server.api.errors import install_error_handlers
 from server.api.main import API_PREFIX, api_routers
 from server.core.config import Settings
@@ -124,5 +124,6 @@ def create_app(
     for router in api_routers:
         app.include_router(router, prefix=API_PREFIX)
     annotate_roles(app)
+    app.add_middleware(CloseSessionsMiddleware)
     app.add_middleware(AllowHeaderMiddleware, openapi=app.openapi)
     return app

@@ -17,7 +17,7 @@ dependencies and written into the OpenAPI document as ``x-required-role``
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -27,6 +27,7 @@ from fastapi.routing import APIRoute
 from fastapi.security import APIKeyCookie, OAuth2PasswordBearer
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from server.core.roles import Role
 from server.crud import auth as auth_crud
@@ -35,10 +36,12 @@ from server.services import AppServices
 
 __all__ = [
     "CSRF_HEADER",
+    "DB_SESSIONS",
     "SESSION_COOKIE",
     "WRITE_METHODS",
     "AdminUser",
     "ClinicianUser",
+    "CloseSessionsMiddleware",
     "CurrentPrincipal",
     "CurrentPrincipalNow",
     "CurrentUser",
@@ -57,6 +60,7 @@ WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 _TOUCH_EVERY_S = 60.0
 
 _bearer = OAuth2PasswordBearer(tokenUrl="/api/v1/auth/token", auto_error=False)
+# Only documented (annotate_roles): the login dependencies read the cookie from the request.
 _cookie = APIKeyCookie(name=SESSION_COOKIE, auto_error=False, description="browser session")
 
 
@@ -69,18 +73,45 @@ async def get_services(request: Request) -> AppServices:
 ServicesDep = Annotated[AppServices, Depends(get_services)]
 
 
-async def get_db(request: Request, services: ServicesDep) -> AsyncIterator[Session]:
+DB_SESSIONS = "limpact.db_sessions"  # scope key: the sessions a request opened
+
+
+async def get_db(request: Request) -> Session:
     """A database session for the request: a writer (``BEGIN IMMEDIATE`` on SQLite) for
     state-changing methods, a reader otherwise. Routes commit; anything else rolls back.
 
-    An async generator, so that it costs no worker-thread hop: making a Session does no I/O
-    (the connection is taken at the first query, on the route's thread)."""
+    A plain coroutine, so that it costs no worker-thread hop (making a Session does no I/O: the
+    connection is taken at the first query, on the route's thread) and no exit stack (a
+    generator dependency cost ~5 % of a light read): :class:`CloseSessionsMiddleware` closes
+    the session once the request is done with it."""
+    opened: list[Session] | None = request.scope.get(DB_SESSIONS)
+    if opened is None:
+        raise RuntimeError("get_db needs CloseSessionsMiddleware around the app (create_app)")
+    services: AppServices = request.app.state.services
     maker = services.db.writer if request.method in WRITE_METHODS else services.db.reader
     session = maker()
-    try:
-        yield session
-    finally:
-        session.close()
+    opened.append(session)
+    return session
+
+
+class CloseSessionsMiddleware:
+    """Closes the database sessions of a request (rolling back what was not committed) when the
+    app is done with it: after the response and its background tasks, or an error."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        opened: list[Session] = []
+        scope[DB_SESSIONS] = opened
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            for session in opened:
+                session.close()
 
 
 SessionDep = Annotated[Session, Depends(get_db)]
@@ -152,18 +183,18 @@ def _admit(
     return Principal(user=user, auth_id=auth.id, via=via, token_hash=auth.token_hash), stale
 
 
-async def get_principal(
-    request: Request,
-    services: ServicesDep,
-    background: BackgroundTasks,
-    bearer: Annotated[str | None, Depends(_bearer)],
-    cookie: Annotated[str | None, Depends(_cookie)],
-) -> Principal:
+Bearer = Annotated[str | None, Depends(_bearer)]
+
+
+async def get_principal(request: Request, background: BackgroundTasks, bearer: Bearer) -> Principal:
     """The logged-in caller; 401 without a valid login, 403 for a cookie request without CSRF.
 
     On the event loop when the login is in the auth cache (nearly always: no thread hop for
-    it); the database is read on a worker thread when it is not."""
-    token, via = _token(bearer, cookie)
+    it); the database is read on a worker thread when it is not. The cookie is read from the
+    request, not through a dependency of its own: each dependency FastAPI solves costs ~50 us
+    (the cookie scheme is still in the OpenAPI document, :func:`annotate_roles`)."""
+    services: AppServices = request.app.state.services
+    token, via = _token(bearer, request.cookies.get(SESSION_COOKIE))
     key = services.keys.token_hash(token)
     found = services.auth_cache.get(key)
     if found is None:
@@ -175,15 +206,12 @@ async def get_principal(
 
 
 async def get_principal_now(
-    request: Request,
-    services: ServicesDep,
-    background: BackgroundTasks,
-    bearer: Annotated[str | None, Depends(_bearer)],
-    cookie: Annotated[str | None, Depends(_cookie)],
+    request: Request, background: BackgroundTasks, bearer: Bearer
 ) -> Principal:
     """As :func:`get_principal`, but never on a worker thread, even to read the database: for
     the e-stop, which must not queue behind other requests."""
-    token, via = _token(bearer, cookie)
+    services: AppServices = request.app.state.services
+    token, via = _token(bearer, request.cookies.get(SESSION_COOKIE))
     key = services.keys.token_hash(token)
     found = services.auth_cache.get(key)
     if found is None:
@@ -198,15 +226,12 @@ CurrentPrincipal = Annotated[Principal, Depends(get_principal)]
 CurrentPrincipalNow = Annotated[Principal, Depends(get_principal_now)]
 
 
-async def _current_user(principal: CurrentPrincipal) -> User:
-    return principal.user
-
-
-CurrentUser = Annotated[User, Depends(_current_user)]
-
-
 def _require(role: Role) -> Callable[..., Awaitable[User]]:
-    async def dependency(principal: CurrentPrincipal) -> User:
+    """The dependency of a role: the caller's user, 403 below ``role``. It authenticates by
+    itself (one dependency to solve, not one for the role and one for the login)."""
+
+    async def dependency(request: Request, background: BackgroundTasks, bearer: Bearer) -> User:
+        principal = await get_principal(request, background, bearer)
         if Role.parse(principal.user.role) < role:
             raise HTTPException(
                 status_code=403, detail=f"this needs the {role.label} role or higher"
@@ -218,7 +243,9 @@ def _require(role: Role) -> Callable[..., Awaitable[User]]:
     return dependency
 
 
-ViewerUser = Annotated[User, Depends(_require(Role.VIEWER))]
+_viewer = _require(Role.VIEWER)
+CurrentUser = Annotated[User, Depends(_viewer)]
+ViewerUser = Annotated[User, Depends(_viewer)]
 OperatorUser = Annotated[User, Depends(_require(Role.OPERATOR))]
 ClinicianUser = Annotated[User, Depends(_require(Role.CLINICIAN))]
 AdminUser = Annotated[User, Depends(_require(Role.ADMIN))]
@@ -230,7 +257,7 @@ def _roles_in(dependant: Dependant) -> list[Role]:
     role = getattr(call, "min_role", None)
     if isinstance(role, Role):
         found.append(role)
-    if call in (get_principal, get_principal_now, _current_user):
+    if call in (get_principal, get_principal_now):
         found.append(Role.VIEWER)
     for sub in dependant.dependencies:
         found.extend(_roles_in(sub))
@@ -255,12 +282,29 @@ def _api_routes(routes: Any) -> Iterator[APIRoute]:
 
 
 def annotate_roles(app: FastAPI) -> None:
-    """Write each route's role into its OpenAPI operation as ``x-required-role``.
+    """Write each route's role into its OpenAPI operation as ``x-required-role``, and the
+    browser's session cookie as the other way to log in to it (the cookie is read by the login
+    dependency itself, so FastAPI does not see it as a security scheme).
 
     Call it before the app serves or builds its OpenAPI document (routes are composed lazily).
     """
+    cookie = _cookie.scheme_name
     for route in _api_routes(app.router.routes):
         role = required_role(route)
         extra = dict(route.openapi_extra or {})
         extra["x-required-role"] = role.label if role is not None else "none"
+        if role is not None:
+            extra["security"] = [{cookie: []}]  # FastAPI appends it to the bearer's
         route.openapi_extra = extra
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            doc = build()
+            schemes = doc.setdefault("components", {}).setdefault("securitySchemes", {})
+            schemes[cookie] = _cookie.model.model_dump(
+                mode="json", by_alias=True, exclude_none=True
+            )
+        return app.openapi_schema or build()
+
+    app.openapi = openapi  # type: ignore[method-assign]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import inspect
 import threading
+import uuid
 from typing import Any
 
 import pytest
@@ -17,7 +18,7 @@ from server.api import routing
 from server.api.deps import _api_routes
 from server.api.main import api_routers
 from server.crud import sessions as sessions_crud
-from tests.server.conftest import FIT, Api
+from tests.server.conftest import FIT, PATIENT, Api
 
 
 class _Out(BaseModel):
@@ -116,3 +117,27 @@ def test_session_views_take_the_same_queries_for_one_session_as_for_many(api: Ap
         assert r.json() == view_of.model_dump(mode="json")
     fitted = {v.id: v.readiness.fit_recorded for v in many}
     assert fitted == {s["id"]: s["id"] == sessions[0]["id"] for s in sessions}
+
+
+def test_every_request_gives_its_database_connection_back(api: Api) -> None:
+    """Sessions are closed by CloseSessionsMiddleware after the response: after reads, writes and
+    refusals (404, 422, and a 409 from inside a write), no connection stays out and the write
+    lock is free (a later write succeeds)."""
+    headers = api.as_role("clinician")
+    s = api.session()
+    bad = str(uuid.uuid4())
+    answers = [
+        api.client.get(f"/api/v1/sessions/{s['id']}", headers=headers).status_code,
+        api.client.get(f"/api/v1/sessions/{bad}", headers=headers).status_code,
+        api.client.post("/api/v1/patients", json={"code": ""}, headers=headers).status_code,
+        api.client.post(f"/api/v1/sessions/{s['id']}/close", json={}, headers=headers).status_code,
+        api.client.post(
+            f"/api/v1/sessions/{s['id']}/events", json={"text": "after"}, headers=headers
+        ).status_code,
+    ]
+    # the 409 is raised inside the writer's transaction (SQLite's write lock already taken)
+    assert answers == [200, 404, 422, 200, 409]
+    assert api.services.db.engine.pool.checkedout() == 0
+    p = api.client.post("/api/v1/patients", json={**PATIENT, "code": "AFTER-1"}, headers=headers)
+    assert p.status_code == 201, p.text
+    assert api.services.db.engine.pool.checkedout() == 0
