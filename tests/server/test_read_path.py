@@ -4,6 +4,7 @@ number of queries that does not grow with the number of sessions."""
 from __future__ import annotations
 
 import inspect
+import re
 import threading
 import uuid
 from typing import Any
@@ -141,3 +142,24 @@ def test_every_request_gives_its_database_connection_back(api: Api) -> None:
     p = api.client.post("/api/v1/patients", json={**PATIENT, "code": "AFTER-1"}, headers=headers)
     assert p.status_code == 201, p.text
     assert api.services.db.engine.pool.checkedout() == 0
+
+
+def test_no_route_of_one_router_can_take_a_path_of_another() -> None:
+    """The routers are included in the order of use (server/api/main.py); that is safe only if
+    no path one router serves also matches a route of another with the same method."""
+    from starlette.routing import compile_path
+
+    table = []
+    for index, router in enumerate(api_routers):
+        for route in _api_routes(router.routes):
+            regex, _, _ = compile_path(route.path)
+            concrete = re.sub(r"\{[^}]+\}", "p1", route.path)
+            table.append((index, route.path, route.methods, regex, concrete))
+    assert len(table) > 40
+    for index, path, methods, _, concrete in table:
+        takers = [
+            (other_path, other_index)
+            for other_index, other_path, other_methods, other_regex, _ in table
+            if other_index != index and methods & other_methods and other_regex.match(concrete)
+        ]
+        assert takers == [], f"{sorted(methods)} {path} would also match {takers}"
