@@ -186,6 +186,26 @@ def _admit(
 Bearer = Annotated[str | None, Depends(_bearer)]
 
 
+def _presented(request: Request, bearer: str | None) -> tuple[AppServices, str, str, str]:
+    """The services, the token the request presents, how (bearer or cookie), and its hash."""
+    services: AppServices = request.app.state.services
+    token, via = _token(bearer, request.cookies.get(SESSION_COOKIE))
+    return services, token, via, services.keys.token_hash(token)
+
+
+def _principal(
+    request: Request,
+    background: BackgroundTasks,
+    services: AppServices,
+    found: tuple[AuthSession, User] | None,
+    via: str,
+) -> Principal:
+    principal, stale = _admit(request, services, found, via)
+    if stale and services.auth_cache.claim_touch(principal.auth_id, _TOUCH_EVERY_S):
+        background.add_task(_touch, services, principal.auth_id)
+    return principal
+
+
 async def get_principal(request: Request, background: BackgroundTasks, bearer: Bearer) -> Principal:
     """The logged-in caller; 401 without a valid login, 403 for a cookie request without CSRF.
 
@@ -193,16 +213,11 @@ async def get_principal(request: Request, background: BackgroundTasks, bearer: B
     it); the database is read on a worker thread when it is not. The cookie is read from the
     request, not through a dependency of its own: each dependency FastAPI solves costs ~50 us
     (the cookie scheme is still in the OpenAPI document, :func:`annotate_roles`)."""
-    services: AppServices = request.app.state.services
-    token, via = _token(bearer, request.cookies.get(SESSION_COOKIE))
-    key = services.keys.token_hash(token)
+    services, token, via, key = _presented(request, bearer)
     found = services.auth_cache.get(key)
     if found is None:
         found = await run_in_threadpool(_look_up, services, token, key)
-    principal, stale = _admit(request, services, found, via)
-    if stale and services.auth_cache.claim_touch(principal.auth_id, _TOUCH_EVERY_S):
-        background.add_task(_touch, services, principal.auth_id)
-    return principal
+    return _principal(request, background, services, found, via)
 
 
 async def get_principal_now(
@@ -210,16 +225,11 @@ async def get_principal_now(
 ) -> Principal:
     """As :func:`get_principal`, but never on a worker thread, even to read the database: for
     the e-stop, which must not queue behind other requests."""
-    services: AppServices = request.app.state.services
-    token, via = _token(bearer, request.cookies.get(SESSION_COOKIE))
-    key = services.keys.token_hash(token)
+    services, token, via, key = _presented(request, bearer)
     found = services.auth_cache.get(key)
     if found is None:
         found = _look_up(services, token, key)
-    principal, stale = _admit(request, services, found, via)
-    if stale and services.auth_cache.claim_touch(principal.auth_id, _TOUCH_EVERY_S):
-        background.add_task(_touch, services, principal.auth_id)
-    return principal
+    return _principal(request, background, services, found, via)
 
 
 CurrentPrincipal = Annotated[Principal, Depends(get_principal)]
