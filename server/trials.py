@@ -258,11 +258,15 @@ class TrialRunner:
         """Percent done, time left, the current block, and the state."""
         n = self.program.n_samples
         if self.result is not None:  # over: the link may be detached; the last sample stands
-            got: tuple[int, np.ndarray] | None = (self.result.ended_tick, self._last)
+            last = self._last  # the follower wrote it before the result, and no more after
+            got: tuple[int, np.ndarray] | None = (self.result.ended_tick, last)
             idx = self.result.samples_played
         else:
-            got = self.client.newest(self._last)
-            idx = int(self._last[self._i_index]) if got else 0
+            # A buffer of this call's own: requests may ask at any time, and the follower
+            # decides the outcome from what it read into self._last.
+            last = np.zeros_like(self._last)
+            got = self.client.newest(last)
+            idx = int(last[self._i_index]) if got else 0
         ev = self.program.event_at(max(idx - 1, 0))
         return {
             "percent": 100.0 * min(idx, n) / n,
@@ -270,7 +274,7 @@ class TrialRunner:
             "n_samples": n,
             "time_left_s": max(n - idx, 0) * DT_S,
             "current_block": ev.label if ev else None,
-            "state": SafetyState(int(self._last[self._i_state])).name if got else "UNKNOWN",
+            "state": SafetyState(int(last[self._i_state])).name if got else "UNKNOWN",
             "status": self.result.status if self.result else "running",
         }
 

@@ -132,6 +132,25 @@ def test_a_trial_plays_records_every_sample_and_completes(station: Station, tmp_
     assert runner.progress()["percent"] == 100.0
 
 
+def test_progress_never_writes_the_sample_the_follower_decides_from(
+    station: Station, tmp_path: Path
+) -> None:
+    """Progress requests come on request threads at any time; the follower reads the newest
+    sample into its own buffer and takes the outcome from it. A progress call that read into
+    the same buffer could change (or tear) that sample between the follower's read and use."""
+    runner = TrialRunner(
+        station.client, station.send, torque_program(), SafetyLimits(), tmp_path / "p.arrows", "p"
+    )
+    deadline = time.monotonic() + 5.0
+    while station.client.newest(np.zeros(len(station.client.channel_names))) is None:
+        assert time.monotonic() < deadline, "the station published no sample"
+        time.sleep(0.01)
+    runner._last[:] = -7.0
+    answer = runner.progress()
+    assert answer["state"] != "UNKNOWN" and answer["status"] == "running"
+    assert (runner._last == -7.0).all()
+
+
 def test_samples_from_before_the_start_are_not_taken_for_the_end_of_the_program(
     station: Station, tmp_path: Path
 ) -> None:
