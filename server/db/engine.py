@@ -29,11 +29,15 @@ from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-__all__ = ["POOL_OVERFLOW", "POOL_SIZE", "Database", "make_engine"]
+__all__ = ["POOL_OVERFLOW", "POOL_SIZE", "READS_NEVER_WAIT", "Database", "make_engine"]
 
 _SQLITE_BUSY_TIMEOUT_MS = 10_000
 POOL_SIZE = 40  # connections kept open: the worker threads that can query at once
 POOL_OVERFLOW = 20  # opened beyond that under a burst, closed when returned
+# Session.info key, True on a reader session whose queries never wait: SQLite in WAL mode, where
+# a reader neither takes nor waits for a lock and the file is local. Not PostgreSQL: its reads
+# go over a socket, to a server that may be slow or far.
+READS_NEVER_WAIT = "limpact.reads_never_wait"
 
 
 def make_engine(url: str) -> Engine:
@@ -78,9 +82,12 @@ class Database:
         """Open the database at ``url`` (the schema must already be migrated)."""
         engine = make_engine(url)
         write_bind = engine.execution_options(sqlite_immediate=True)
+        never_wait = engine.dialect.name == "sqlite"
         return cls(
             engine=engine,
-            reader=sessionmaker(bind=engine, expire_on_commit=False),
+            reader=sessionmaker(
+                bind=engine, expire_on_commit=False, info={READS_NEVER_WAIT: never_wait}
+            ),
             writer=sessionmaker(bind=write_bind, expire_on_commit=False),
         )
 

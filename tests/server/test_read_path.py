@@ -1,8 +1,10 @@
-"""What a read costs the server: one worker-thread hop per request, and the sessions' views in a
-number of queries that does not grow with the number of sessions."""
+"""What a read costs the server: one worker-thread hop per request, none for a light read on
+SQLite, and the sessions' views in a number of queries that does not grow with the number of
+sessions."""
 
 from __future__ import annotations
 
+import asyncio
 import inspect
 import re
 import threading
@@ -14,11 +16,14 @@ from fastapi import Depends, FastAPI, HTTPException
 from fastapi.testclient import TestClient
 from pydantic import BaseModel
 from sqlalchemy import event
+from sqlalchemy import orm as sqlalchemy_orm
 
 from server.api import routing
 from server.api.deps import _api_routes
 from server.api.main import api_routers
+from server.crud import patients as patients_crud
 from server.crud import sessions as sessions_crud
+from server.db.engine import READS_NEVER_WAIT
 from tests.server.conftest import FIT, PATIENT, Api
 
 
@@ -163,3 +168,75 @@ def test_no_route_of_one_router_can_take_a_path_of_another() -> None:
             if other_index != index and methods & other_methods and other_regex.match(concrete)
         ]
         assert takers == [], f"{sorted(methods)} {path} would also match {takers}"
+
+
+def _where(monkeypatch: pytest.MonkeyPatch, module: Any, name: str, seen: list[str]) -> None:
+    """Record, for each call of ``module.name``, whether it ran on the event loop's thread."""
+    real = getattr(module, name)
+
+    def recorded(*args: Any, **kwargs: Any) -> Any:
+        try:
+            asyncio.get_running_loop()
+            seen.append(f"{name}: loop")
+        except RuntimeError:
+            seen.append(f"{name}: worker")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, recorded)
+
+
+def test_a_light_read_runs_on_the_loop_on_sqlite_and_on_a_worker_thread_otherwise(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On SQLite (readers never wait) a light read runs on the event loop; a page larger than
+    LOOP_PAGE_MAX rows, a write, and every read on PostgreSQL run on a worker thread."""
+    sqlite = api.services.db.dialect == "sqlite"
+    with api.services.db.reader() as s:
+        assert s.info[READS_NEVER_WAIT] is sqlite
+    with api.services.db.writer() as s:
+        assert not s.info.get(READS_NEVER_WAIT)
+    headers = api.as_role("clinician")
+    p = api.patient()
+    seen: list[str] = []
+    for name in ("get_patient", "list_patients", "create_patient"):
+        _where(monkeypatch, patients_crud, name, seen)
+    big = routing.LOOP_PAGE_MAX + 1
+    answers = [
+        api.client.get(f"/api/v1/patients/{p['id']}", headers=headers),
+        api.client.get("/api/v1/patients?limit=20", headers=headers),
+        api.client.get(f"/api/v1/patients?limit={big}", headers=headers),
+        api.client.post("/api/v1/patients", json={**PATIENT, "code": "W-1"}, headers=headers),
+        api.client.get(f"/api/v1/patients/{uuid.uuid4()}", headers=headers),
+    ]
+    assert [r.status_code for r in answers] == [200, 200, 200, 201, 404]
+    assert answers[0].json() == p
+    assert [x["code"] for x in answers[2].json()["data"]] == [p["code"]]
+    light = "loop" if sqlite else "worker"
+    assert seen == [
+        f"get_patient: {light}",
+        f"list_patients: {light}",
+        "list_patients: worker",
+        "create_patient: worker",
+        f"get_patient: {light}",  # the 404 is raised on the loop, and answered as ever
+    ]
+    assert api.services.db.engine.pool.checkedout() == 0
+
+
+def test_runs_on_loop_needs_a_marked_endpoint_sessions_that_never_wait_and_a_small_page() -> None:
+    class _Session(sqlalchemy_orm.Session):
+        pass
+
+    def read(**_: Any) -> None:
+        return None
+
+    quick = _Session(info={READS_NEVER_WAIT: True})
+    slow = _Session(info={READS_NEVER_WAIT: False})
+    assert not routing.runs_on_loop(read, {"session": quick})  # not marked
+    light = routing.light_read(read)
+    assert routing.runs_on_loop(light, {"session": quick})
+    assert routing.runs_on_loop(light, {"session": quick, "limit": routing.LOOP_PAGE_MAX})
+    assert not routing.runs_on_loop(light, {"session": quick, "limit": routing.LOOP_PAGE_MAX + 1})
+    assert not routing.runs_on_loop(light, {"session": slow})
+    assert not routing.runs_on_loop(light, {"a": quick, "b": slow})
+    assert not routing.runs_on_loop(light, {"session": _Session()})  # unknown: a worker thread
+    assert not routing.runs_on_loop(light, {"user": object()})  # no database session at all

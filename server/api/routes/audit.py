@@ -12,7 +12,7 @@ from pydantic import BeforeValidator, StringConstraints
 
 from server.api.deps import ClinicianUser, ServicesDep, SessionDep
 from server.api.responses import AUTH, UNAVAILABLE, responses
-from server.api.routing import api_router
+from server.api.routing import api_router, light_read
 from server.domain import audit
 from server.schemas.audit import AuditEntryPublic, AuditPage, AuditProblemPublic, AuditVerifyPublic
 
@@ -36,6 +36,7 @@ Filter = Annotated[str, StringConstraints(max_length=64, pattern=r"^[A-Za-z0-9_.
 @router.get(
     "", response_model=AuditPage, summary="List the audit trail, newest first, with filters"
 )
+@light_read
 def list_audit(
     session: SessionDep,
     _: ClinicianUser,

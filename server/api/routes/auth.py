@@ -175,7 +175,8 @@ def logout(
     responses=responses(AUTH, UNAVAILABLE),
     summary="The logged-in user",
 )
-def me(user: CurrentUser) -> UserPublic:
+async def me(user: CurrentUser) -> UserPublic:
+    # On the loop: the user is the login's, already in memory (no database read).
     return UserPublic.model_validate(user)
 
 

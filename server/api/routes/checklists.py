@@ -9,7 +9,7 @@ from fastapi import Path
 
 from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
-from server.api.routing import api_router
+from server.api.routing import api_router, light_read
 from server.crud import checklists as crud
 from server.crud import sessions as sessions_crud
 from server.domain.checklists import TEMPLATES
@@ -34,7 +34,7 @@ StepKey = Annotated[str, Path(pattern=r"^[a-z_]{1,40}$", description="the step's
     response_model=list[TemplatePublic],
     summary="The don and doff templates",
 )
-def templates(_: ViewerUser) -> list[TemplatePublic]:
+async def templates(_: ViewerUser) -> list[TemplatePublic]:
     return [
         TemplatePublic(
             kind=t.kind,  # type: ignore[arg-type]
@@ -51,6 +51,7 @@ def templates(_: ViewerUser) -> list[TemplatePublic]:
     responses=NOT_FOUND,
     summary="The checklists of a session",
 )
+@light_read
 def list_checklists(session_id: uuid.UUID, session: SessionDep, _: ViewerUser) -> ChecklistsPublic:
     s = sessions_crud.get_session(session=session, session_id=str(session_id))
     rows = crud.list_checklists(session=session, clinical=s)
@@ -87,6 +88,7 @@ def start_checklist(
     responses=NOT_FOUND,
     summary="One checklist with its steps and times",
 )
+@light_read
 def get_checklist(
     session_id: uuid.UUID, checklist_id: uuid.UUID, session: SessionDep, _: ViewerUser
 ) -> ChecklistPublic:

@@ -9,7 +9,7 @@ from fastapi import Query
 
 from server.api.deps import OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
-from server.api.routing import api_router
+from server.api.routing import api_router, light_read
 from server.crud import fits as crud
 from server.crud import patients as patients_crud
 from server.crud import sessions as sessions_crud
@@ -64,6 +64,7 @@ def record_fit(
     responses=NOT_FOUND,
     summary="The newest fit of a session",
 )
+@light_read
 def get_fit(session_id: uuid.UUID, session: SessionDep, _: ViewerUser) -> FitPublic:
     s = sessions_crud.get_session(session=session, session_id=str(session_id))
     return crud.fit_public(crud.latest_fit(session=session, clinical=s))
@@ -75,6 +76,7 @@ def get_fit(session_id: uuid.UUID, session: SessionDep, _: ViewerUser) -> FitPub
     responses=NOT_FOUND,
     summary="Every fit of a session, newest first",
 )
+@light_read
 def list_fits(session_id: uuid.UUID, session: SessionDep, _: ViewerUser) -> FitsPublic:
     s = sessions_crud.get_session(session=session, session_id=str(session_id))
     fits = [crud.fit_public(f) for f in crud.list_fits(session=session, clinical=s)]

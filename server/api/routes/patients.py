@@ -10,7 +10,7 @@ from pydantic import StringConstraints
 
 from server.api.deps import ClinicianUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
-from server.api.routing import api_router
+from server.api.routing import api_router, light_read
 from server.crud import patients as crud
 from server.schemas.common import NO_CONTROL_CHARS
 from server.schemas.patient import PatientCreate, PatientPublic, PatientsPublic, PatientUpdate
@@ -25,6 +25,7 @@ SearchText = Annotated[str, StringConstraints(max_length=100, pattern=NO_CONTROL
 @router.get(
     "", response_model=PatientsPublic, summary="List and search patients (code or diagnosis)"
 )
+@light_read
 def list_patients(
     session: SessionDep,
     _: ViewerUser,
@@ -56,6 +57,7 @@ def create_patient(
 @router.get(
     "/{patient_id}", response_model=PatientPublic, responses=NOT_FOUND, summary="One patient"
 )
+@light_read
 def get_patient(patient_id: uuid.UUID, session: SessionDep, _: ViewerUser) -> PatientPublic:
     return crud.patient_public(crud.get_patient(session=session, patient_id=str(patient_id)))
 

@@ -11,7 +11,7 @@ from pydantic import StringConstraints
 
 from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
-from server.api.routing import api_router
+from server.api.routing import api_router, light_read
 from server.crud import sessions as crud
 from server.domain import audit
 from server.schemas.common import NO_CONTROL_CHARS
@@ -45,6 +45,7 @@ def controller_view(services: AppServices) -> crud.ControllerView:
 
 
 @router.get("", response_model=SessionsPublic, summary="List sessions, newest first")
+@light_read
 def list_sessions(
     session: SessionDep,
     services: ServicesDep,
@@ -89,6 +90,7 @@ def create_session(
 @router.get(
     "/{session_id}", response_model=SessionPublic, responses=NOT_FOUND, summary="One session"
 )
+@light_read
 def get_session(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> SessionPublic:
@@ -102,6 +104,7 @@ def get_session(
     responses=NOT_FOUND,
     summary="Whether trials may start (fit recorded, don complete, no latched fault)",
 )
+@light_read
 def get_readiness(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> Readiness:
@@ -183,6 +186,7 @@ def delete_session(
     responses=NOT_FOUND,
     summary="A session's events",
 )
+@light_read
 def list_events(
     session_id: uuid.UUID,
     session: SessionDep,

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
+import time
 from typing import Any
 
 from fastapi import BackgroundTasks, HTTPException
@@ -90,9 +91,8 @@ def controller_status(services: AppServices) -> ControllerStatus:
 
 
 @router.get("", response_model=StatusPublic, summary="Controller health and timing, server facts")
-def get_status(services: ServicesDep, _: ViewerUser) -> StatusPublic:
-    import time
-
+async def get_status(services: ServicesDep, _: ViewerUser) -> StatusPublic:
+    # On the loop, like the safety state: the monitor's snapshot never waits.
     return StatusPublic(
         controller=controller_status(services),
         server=ServerStatus(
@@ -104,7 +104,7 @@ def get_status(services: ServicesDep, _: ViewerUser) -> StatusPublic:
 
 
 @router.get("/safety", response_model=SafetyPublic, summary="The controller's safety state")
-def get_safety(services: ServicesDep, _: ViewerUser) -> SafetyPublic:
+async def get_safety(services: ServicesDep, _: ViewerUser) -> SafetyPublic:
     snap = _snapshot(services)
     connected = snap.attached and snap.alive
     return SafetyPublic(
