@@ -158,6 +158,7 @@ def _serve(args: argparse.Namespace) -> int:
     from controller.link import check_station
     from server.core.config import Settings
     from server.crud.users import bootstrap_admin
+    from server.http_protocol import CoalescingHttpToolsProtocol
     from server.main import create_app, default_controller_command
 
     settings = _settings(args)
@@ -188,8 +189,15 @@ def _serve(args: argparse.Namespace) -> int:
         )
     # No access log: a line per request costs CPU at the load the API is built for; state
     # changes are in the audit trail.
+    # Each response in one socket write (server/http_protocol.py).
     uvicorn.run(
-        app, host=settings.host, port=settings.port, workers=1, log_level="info", access_log=False
+        app,
+        host=settings.host,
+        port=settings.port,
+        workers=1,
+        log_level="info",
+        access_log=False,
+        http=CoalescingHttpToolsProtocol,
     )
     return 0
 
