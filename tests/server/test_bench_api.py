@@ -117,3 +117,57 @@ def test_reader_files_samples_by_tick_into_the_phase_that_was_current(
     assert (load.samples, load.missed) == (200, 100)
     assert reader.bursts("load") == "1 stall(s), longest 100 ticks, worst lateness 5.0 ms"
     assert reader.bursts("idle").startswith("1 stall(s), longest 50 ticks")
+
+
+_RUN_OUTPUT = """\
+controller: real controller (limpact controller --backend sim); alive: True
+load: 12000 requests in 60 s of load blocks = 200.0 req/s (target 200); status codes {{200: 12000}}; errors {errors}
+latency ms: p50 3.33  p90 5.24  p99 {p99}  max 43.57  (target p99 <= 25)
+server CPU idle 3.0 % of a core; CPU per request: server {cpu} ms, load generator 0.38 ms; load average 0.6 on 2 CPUs
+controller missed deadlines, idle: 0 of 60038 ticks = 0.0000 %; lateness p99 3 us; no stalls; per block: 0
+missed-deadline rate ratio load/idle: {ratio} (95 % interval over the 20 pairs 0.00-1.00); target no worse: {verdict}
+targets met
+"""  # noqa: E501 - bench_api.py's lines as it prints them
+
+
+def _run_text(p99: float, cpu: float = 2.5, errors: int = 0, ratio: str = "0.50",
+              verdict: str = "met (no worse under load)") -> str:  # fmt: skip
+    return _RUN_OUTPUT.format(p99=p99, cpu=cpu, errors=errors, ratio=ratio, verdict=verdict)
+
+
+def test_the_runs_script_reads_each_runs_figures_and_judges_the_median_run() -> None:
+    from bench_api_runs import parse_run, summary
+
+    run = parse_run(_run_text(8.14, cpu=2.44))
+    assert (run.requests, run.rate, run.errors, run.p99_ms, run.server_cpu_ms) == (
+        12000, 200.0, 0, 8.14, 2.44
+    )  # fmt: skip
+    assert run.ratio == 0.5 and run.rate_met
+    # 3 of 5 runs meet p99 <= 25: the median run does
+    runs = [parse_run(_run_text(p)) for p in (7.7, 76.5, 16.0, 24.3, 107.4)]
+    lines, ok = summary(runs)
+    assert ok and "p99 24.30 ms" in lines[0] and "met in 3 of 5 runs" in lines[0]
+    # 2 of 5: it does not
+    runs = [parse_run(_run_text(p)) for p in (7.7, 76.5, 26.0, 24.3, 107.4)]
+    lines, ok = summary(runs)
+    assert not ok and "p99 26.00 ms" in lines[0] and lines[-1].startswith("TARGET MISSED")
+    # one run with an error, or one worse under load beyond the noise, fails the whole
+    runs = [parse_run(_run_text(8.0)) for _ in range(3)]
+    assert summary(runs)[1]
+    errored = [*runs[:2], parse_run(_run_text(8.0, errors=1))]
+    lines, ok = summary(errored)
+    assert not ok and "runs [3] had errors" in lines[1]
+    worse = [*runs[:2], parse_run(_run_text(8.0, ratio="4.00", verdict="NOT MET (worse)"))]
+    lines, ok = summary(worse)
+    assert not ok and "beyond the noise in runs [3]" in lines[2]
+
+
+def test_the_runs_script_names_the_line_a_run_did_not_print() -> None:
+    from bench_api_runs import parse_run
+
+    text = _run_text(8.0).replace("latency ms:", "lat:")
+    with pytest.raises(ValueError, match="no latency line"):
+        parse_run(text)
+    no_controller = "\n".join(line for line in _run_text(8.0).splitlines() if "ratio" not in line)
+    run = parse_run(no_controller)
+    assert run.ratio is None and run.ratio_verdict == "not measured"
