@@ -43,7 +43,7 @@ class CoalescingTransport:
             return
         if not self._pending:
             self._loop.call_soon(self.flush)
-        self._pending.append(bytes(data))
+        self._pending.append(data if isinstance(data, bytes) else bytes(data))  # no copy
         self._pending_bytes += len(data)
         if self._pending_bytes >= FLUSH_AT_BYTES:
             self.flush()
