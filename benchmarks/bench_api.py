@@ -11,6 +11,10 @@ on both alike), ``--seconds`` of load in all (default 60) and as much idle:
 - load blocks: ``--rate`` requests/s (default 200), open loop (requests are sent on schedule
   whether or not earlier ones have answered), a mix of status, patient, session, event, fit,
   audit and me reads; latency p50/p90/p99/max from when each request was due, errors;
+  with ``--writes-per-s`` W, W session notes/s beside them (each a commit, so the server's read
+  cache is emptied W times a second), their own latencies; with ``--cpu-hog``, a busy loop
+  shares the server's CPU throughout (as if the machine, or a stretch of the VM, were about
+  half as fast);
 - both: the controller's missed deadlines, from every sample of the station's telemetry ring
   (read directly through ``LinkClient`` and filed by tick), with the server's own rules
   (server/station.py); the ratio load/idle with a bootstrap 95 % interval over the pairs;
@@ -23,7 +27,7 @@ Traffic goes to 127.0.0.1 only; every loop is bounded in time. Exit code 1 when 
 missed (p99 <= 25 ms, 0 errors, the rate achieved, the ratio no worse beyond the noise).
 
     .venv/bin/python benchmarks/bench_api.py [--seconds 60] [--rate 200] [--pairs 20]
-        [--latency-csv FILE]
+        [--writes-per-s 0] [--cpu-hog] [--latency-csv FILE]
 """
 
 from __future__ import annotations
@@ -190,10 +194,20 @@ class _Conn:
         self.writer: asyncio.StreamWriter | None = None
 
     async def get(self, path: str) -> int:
+        return await self.request(f"GET {path} HTTP/1.1\r\n".encode() + self._prefix)
+
+    async def post_json(self, path: str, body: bytes) -> int:
+        head = (
+            f"POST {path} HTTP/1.1\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n"
+        )
+        return await self.request(head.encode() + self._prefix + body)
+
+    async def request(self, raw: bytes) -> int:
         if self.writer is None:
             self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
         assert self.reader is not None
-        self.writer.write(f"GET {path} HTTP/1.1\r\n".encode() + self._prefix)
+        self.writer.write(raw)
         head = await self.reader.readuntil(b"\r\n\r\n")
         status = int(head[9:12])
         length = 0
@@ -240,8 +254,12 @@ async def _load(
     seconds: float,
     choices: Choices | None = None,
     trail: list[tuple[float, float, str]] | None = None,
+    writes_per_s: float = 0.0,
+    write_latencies: list[float] | None = None,
 ) -> tuple[list[float], int, dict[int, int]]:
-    """Open-loop load: ``rate`` requests/s for ``seconds`` from ``choices`` (default the mix)."""
+    """Open-loop load: ``rate`` requests/s for ``seconds`` from ``choices`` (default the mix);
+    beside them ``writes_per_s`` notes/s added to the sessions (each a commit, which empties the
+    server's read cache), their latencies into ``write_latencies`` and their errors counted."""
     choices = choices or read_mix(ids)
     weights = [w for w, _ in choices]
     latencies: list[float] = []
@@ -270,7 +288,30 @@ async def _load(
         if trail is not None:
             trail.append((due, latencies[-1], path))
 
-    tasks = []
+    async def writes() -> None:
+        nonlocal errors
+        conn = _Conn("127.0.0.1", port, auth)
+        body = b'{"text": "bench write"}'
+        begin = time.perf_counter()
+        for i in range(int(writes_per_s * seconds)):
+            due = begin + i / writes_per_s
+            delay = due - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            path = f"/api/v1/sessions/{random.choice(ids['sessions'])}/events"
+            try:
+                status = await asyncio.wait_for(conn.post_json(path, body), timeout=5.0)
+                codes[status] = codes.get(status, 0) + 1
+                if status != 201:
+                    errors += 1
+            except (TimeoutError, OSError, asyncio.IncompleteReadError, ValueError):
+                errors += 1
+                conn.close()
+            if write_latencies is not None:
+                write_latencies.append(time.perf_counter() - due)
+        conn.close()
+
+    tasks = [asyncio.create_task(writes())] if writes_per_s > 0 else []
     start = time.perf_counter()
     for i in range(int(rate * seconds)):
         due = start + i / rate
@@ -397,6 +438,17 @@ def main(argv: list[str] | None = None) -> int:
         help="load before the blocks, not counted (default 2)",
     )
     p.add_argument(
+        "--cpu-hog",
+        action="store_true",
+        help="run a busy loop on the server's CPUs throughout (a machine about half as fast)",
+    )
+    p.add_argument(
+        "--writes-per-s",
+        type=float,
+        default=0.0,
+        help="session notes added per second beside the reads (default 0: reads only)",
+    )
+    p.add_argument(
         "--latency-csv",
         type=Path,
         help="write every request (due time s, latency s, path) to this CSV file",
@@ -404,6 +456,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if not (0 < args.seconds <= 3600 and 0 < args.rate <= 5000 and 1 <= args.pairs <= 100):
         p.error("--seconds must be in (0, 3600], --rate in (0, 5000], --pairs in 1..100")
+    if not 0 <= args.writes_per_s <= 100:
+        p.error(f"--writes-per-s {args.writes_per_s:g} is out of range; allowed 0-100")
     if not 0 <= args.warmup_seconds <= 60:
         p.error(f"--warmup-seconds {args.warmup_seconds:g} is out of range; allowed 0-60")
     block_s = args.seconds / args.pairs
@@ -460,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     log = open(work / "server.log", "wb")  # noqa: SIM115 - closed in finally
     server = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=log)
     reader: RingReader | None = None
+    hog: subprocess.Popen[bytes] | None = None
     try:
         end = time.monotonic() + 60
         while time.monotonic() < end:
@@ -505,12 +560,18 @@ def main(argv: list[str] | None = None) -> int:
         # controller pins itself to (the last one), as the server keeps itself.
         if len(cpus) >= 2:
             os.sched_setaffinity(0, set(cpus[:-1]))
+        if args.cpu_hog:
+            # Inherits this process's CPUs: the server's. The kernel shares them fairly, so
+            # the server runs about half as fast whenever it has work.
+            hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            print(f"CPU hog: a busy loop on CPUs {sorted(os.sched_getaffinity(0))} throughout")
         schedule = block_schedule(args.pairs)
         print(
             f"{len(schedule)} blocks of {block_s:g} s, idle and load interleaved "
             f"({', '.join(k for k, _ in schedule[:4])}, ...), {args.rate:g} req/s in load blocks"
         )
         latencies: list[float] = []
+        write_lat: list[float] = []
         errors = 0
         codes: dict[int, int] = {}
         cpu_s = {"idle": 0.0, "load": 0.0}
@@ -526,7 +587,16 @@ def main(argv: list[str] | None = None) -> int:
             before, cpu0, ccpu0 = probe.snapshot(), _cpu_s(server.pid), time.process_time()
             if kind_ == "load":
                 lat, err, got = asyncio.run(
-                    _load(port, headers["Authorization"], ids, args.rate, block_s, trail=trail)
+                    _load(
+                        port,
+                        headers["Authorization"],
+                        ids,
+                        args.rate,
+                        block_s,
+                        trail=trail,
+                        writes_per_s=args.writes_per_s,
+                        write_latencies=write_lat,
+                    )
                 )
                 latencies += lat
                 errors += err
@@ -562,6 +632,14 @@ def main(argv: list[str] | None = None) -> int:
             f"p90 {np.percentile(lat_ms, 90):.2f}  p99 {p99:.2f}  "
             f"max {lat_ms.max():.2f}  (target p99 <= 25)"
         )
+        if write_lat:
+            w_ms = np.asarray(write_lat) * 1e3
+            print(
+                f"writes beside the reads: {len(w_ms)} session notes "
+                f"({len(w_ms) / args.seconds:.1f}/s, each a commit); latency ms: p50 "
+                f"{np.percentile(w_ms, 50):.2f}  p99 {np.percentile(w_ms, 99):.2f}  "
+                f"max {w_ms.max():.2f} (no target)"
+            )
         print(
             f"server CPU idle {100 * cpu_s['idle'] / args.seconds:.1f} % of a core; CPU per "
             f"request: server {1e3 * cpu_s['load'] / n:.2f} ms, load generator "
@@ -617,6 +695,9 @@ def main(argv: list[str] | None = None) -> int:
         print("targets met" if ok else "TARGET MISSED")
         return 0 if ok else 1
     finally:
+        if hog is not None:
+            hog.kill()
+            hog.wait(timeout=10)
         if reader is not None:
             with contextlib.suppress(Exception):
                 reader.client.detach()

@@ -233,7 +233,7 @@ def build_services(
 ) -> AppServices:
     """Open (and migrate) the database and make the services; threads are not started yet."""
     settings.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
-    db = Database.open(settings.sqlalchemy_url)
+    db = Database.open(settings.sqlalchemy_url, read_cache_rows=settings.read_cache_rows)
     if migrate:
         upgrade(db.engine)
     services = AppServices.build(settings, db)

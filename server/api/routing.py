@@ -20,27 +20,42 @@ how many others are in flight. On PostgreSQL (a socket to a server that may be s
 larger page, or for anything not marked, the endpoint runs on a worker thread as before, so
 the loop, which also serves the e-stop, never waits on a database.
 
+On the loop, a light read's result is also kept in the database's :class:`ReadCache`
+(server/db/read_cache.py: SQLite only, dropped at the next commit of anyone) under the
+endpoint, its arguments and the caller (:func:`cache_key`); the same read asked again before
+anything was committed is answered from there. What a read takes from outside the database
+(the controller's state, for readiness) is named by its ``vary`` function and is part of the
+key; a read given anything the key cannot hold is not cached.
+
 Every router of ``/api/v1`` is made with :func:`api_router`.
 """
 
 from __future__ import annotations
 
+import datetime as dt
+import enum
 import functools
 import inspect
-from collections.abc import Callable, Mapping
-from typing import Any, TypeVar
+import uuid
+from collections.abc import Callable, Hashable, Mapping
+from dataclasses import dataclass
+from typing import Any, TypeVar, overload
 
 from fastapi import APIRouter
 from fastapi.routing import APIRoute
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from server.db.engine import READS_NEVER_WAIT
+from server.db.engine import READ_CACHE, READS_NEVER_WAIT
+from server.db.models import User
+from server.db.read_cache import ReadCache
+from server.services import AppServices
 
 __all__ = [
     "LOOP_PAGE_MAX",
     "WorkerThreadRoute",
     "api_router",
+    "cache_key",
     "light_read",
     "on_worker_thread",
     "runs_on_loop",
@@ -48,16 +63,70 @@ __all__ = [
 
 LOOP_PAGE_MAX = 100  # rows a light read may page through on the loop (the routes' default pages)
 _LIGHT = "__limpact_light_read__"
+# Argument values a cache key holds as they are (FastAPI has already parsed them).
+_PLAIN = (str, int, float, bytes, uuid.UUID, dt.datetime, dt.date, enum.Enum, type(None))
 
 F = TypeVar("F", bound=Callable[..., Any])
+Vary = Callable[[Mapping[str, Any]], Hashable]
 
 
-def light_read(func: F) -> F:
+@dataclass(frozen=True)
+class _LightRead:
+    vary: Vary | None
+
+
+@overload
+def light_read(func: F) -> F: ...
+@overload
+def light_read(*, vary: Vary) -> Callable[[F], F]: ...
+def light_read(func: F | None = None, *, vary: Vary | None = None) -> F | Callable[[F], F]:
     """Mark a plain endpoint as a light read: it only reads the database, a few small queries
     (one object, or a page whose size is its ``limit`` parameter), and calls nothing that
-    waits. It then runs on the event loop when :func:`runs_on_loop` says so."""
-    setattr(func, _LIGHT, True)
-    return func
+    waits. It then runs on the event loop when :func:`runs_on_loop` says so, and its result is
+    cached until the next commit (see the module doc).
+
+    ``vary``: what else the result depends on, from the endpoint's arguments (for instance the
+    controller's state read through the services); the endpoint may then be given the services.
+    Used as ``@light_read`` or ``@light_read(vary=...)``."""
+
+    def mark(f: F) -> F:
+        setattr(f, _LIGHT, _LightRead(vary))
+        return f
+
+    return mark(func) if func is not None else mark
+
+
+def cache_key(
+    func: Callable[..., Any], kwargs: Mapping[str, Any], vary: Vary | None = None
+) -> Hashable | None:
+    """The key of a call of the light read ``func`` with ``kwargs`` in the read cache, or None
+    if it cannot be cached: the endpoint, every argument but the database sessions (a user as
+    its id and role), the services only when ``vary`` says what is read from them, and
+    ``vary``'s value."""
+    parts: list[Hashable] = []
+    for name in sorted(kwargs):
+        value = kwargs[name]
+        if isinstance(value, Session):
+            continue
+        if isinstance(value, _PLAIN):
+            parts.append((name, type(value).__name__, value))
+        elif isinstance(value, User):
+            parts.append((name, "user", value.id, value.role))
+        elif isinstance(value, AppServices) and vary is not None:
+            continue
+        else:
+            return None
+    return (func.__module__, func.__qualname__, tuple(parts), vary(kwargs) if vary else None)
+
+
+def _read_cache(kwargs: Mapping[str, Any]) -> ReadCache | None:
+    """The read cache of the database sessions among ``kwargs`` (None unless all share one)."""
+    caches = {id(v.info.get(READ_CACHE)): v.info.get(READ_CACHE) for v in kwargs.values()
+              if isinstance(v, Session)}  # fmt: skip
+    if len(caches) != 1:
+        return None
+    cache = next(iter(caches.values()))
+    return cache if isinstance(cache, ReadCache) else None
 
 
 def runs_on_loop(func: Callable[..., Any], kwargs: Mapping[str, Any]) -> bool:
@@ -78,12 +147,16 @@ def on_worker_thread(func: Callable[..., Any]) -> Callable[..., Any]:
     :func:`runs_on_loop` (``func`` itself if it is already a coroutine function)."""
     if inspect.iscoroutinefunction(func):
         return func
-    light = getattr(func, _LIGHT, False)
+    light: _LightRead | None = getattr(func, _LIGHT, None)
 
     @functools.wraps(func)
     async def endpoint(**kwargs: Any) -> Any:
-        if light and runs_on_loop(func, kwargs):
-            return func(**kwargs)
+        if light is not None and runs_on_loop(func, kwargs):
+            cache = _read_cache(kwargs)
+            key = cache_key(func, kwargs, light.vary) if cache is not None else None
+            if cache is None or key is None:
+                return func(**kwargs)
+            return cache.get_or_compute(key, functools.partial(func, **kwargs))
         return await run_in_threadpool(func, **kwargs)
 
     return endpoint

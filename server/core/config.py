@@ -22,6 +22,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from server.db.read_cache import DEFAULT_ROWS
+
 __all__ = [
     "DEFAULT_DATA_DIR",
     "PLACEHOLDER_SECRETS",
@@ -60,6 +62,8 @@ class Settings(BaseSettings):
     cookie_secure : mark the session cookie ``Secure`` (set it behind HTTPS)
     login_attempts_per_ip, login_failures_per_user, login_window_s : rate limit of logins
     argon2_time_cost, argon2_memory_kib, argon2_parallelism : password hashing cost
+    read_cache_rows : rows of light reads' results kept between commits (SQLite only; 0: no
+        cache; server/db/read_cache.py)
     """
 
     model_config = SettingsConfigDict(env_prefix="LIMPACT_", extra="ignore")
@@ -81,6 +85,7 @@ class Settings(BaseSettings):
     argon2_time_cost: int = Field(default=3, ge=1, le=20)
     argon2_memory_kib: int = Field(default=65536, ge=8, le=4 * 1024 * 1024)
     argon2_parallelism: int = Field(default=4, ge=1, le=16)
+    read_cache_rows: int = Field(default=DEFAULT_ROWS, ge=0, le=1_000_000)
     secret_key: SecretStr | None = Field(default=None, exclude=True)
 
     @field_validator("secret_key")

@@ -22,14 +22,23 @@ itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-__all__ = ["POOL_OVERFLOW", "POOL_SIZE", "READS_NEVER_WAIT", "Database", "make_engine"]
+from server.db.read_cache import DEFAULT_ROWS, DataVersion, ReadCache, data_version_of
+
+__all__ = [
+    "POOL_OVERFLOW",
+    "POOL_SIZE",
+    "READS_NEVER_WAIT",
+    "READ_CACHE",
+    "Database",
+    "make_engine",
+]
 
 _SQLITE_BUSY_TIMEOUT_MS = 10_000
 POOL_SIZE = 40  # connections kept open: the worker threads that can query at once
@@ -38,6 +47,9 @@ POOL_OVERFLOW = 20  # opened beyond that under a burst, closed when returned
 # a reader neither takes nor waits for a lock and the file is local. Not PostgreSQL: its reads
 # go over a socket, to a server that may be slow or far.
 READS_NEVER_WAIT = "limpact.reads_never_wait"
+# Session.info key of a reader session: the database's ReadCache (server/db/read_cache.py), on a
+# SQLite file only.
+READ_CACHE = "limpact.read_cache"
 
 
 def make_engine(url: str) -> Engine:
@@ -76,19 +88,29 @@ class Database:
     engine: Engine
     reader: sessionmaker[Session]
     writer: sessionmaker[Session]
+    read_cache: ReadCache | None = None
+    _version: DataVersion | None = field(default=None, repr=False)
 
     @classmethod
-    def open(cls, url: str) -> Database:
-        """Open the database at ``url`` (the schema must already be migrated)."""
+    def open(cls, url: str, *, read_cache_rows: int = DEFAULT_ROWS) -> Database:
+        """Open the database at ``url`` (the schema must already be migrated).
+
+        ``read_cache_rows``: rows of light reads' results kept (:class:`ReadCache`; a SQLite
+        file only; 0: no cache)."""
         engine = make_engine(url)
         write_bind = engine.execution_options(sqlite_immediate=True)
         never_wait = engine.dialect.name == "sqlite"
+        version = data_version_of(engine) if read_cache_rows > 0 else None
+        cache = ReadCache(version, read_cache_rows) if version is not None else None
+        info: dict[str, Any] = {READS_NEVER_WAIT: never_wait}
+        if cache is not None:
+            info[READ_CACHE] = cache
         return cls(
             engine=engine,
-            reader=sessionmaker(
-                bind=engine, expire_on_commit=False, info={READS_NEVER_WAIT: never_wait}
-            ),
+            reader=sessionmaker(bind=engine, expire_on_commit=False, info=info),
             writer=sessionmaker(bind=write_bind, expire_on_commit=False),
+            read_cache=cache,
+            _version=version,
         )
 
     @property
@@ -97,5 +119,7 @@ class Database:
         return self.engine.dialect.name
 
     def close(self) -> None:
-        """Close every pooled connection."""
+        """Close every pooled connection (and the data-version watcher)."""
+        if self._version is not None:
+            self._version.close()
         self.engine.dispose()

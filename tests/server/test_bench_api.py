@@ -4,6 +4,7 @@ would report a target met or missed on figures it never measured."""
 
 from __future__ import annotations
 
+import asyncio
 import math
 import os
 import sys
@@ -19,7 +20,7 @@ from controller.link import ControllerLink, segment_path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 
-from bench_api import RingReader, _ratio, block_schedule, ratio_interval
+from bench_api import RingReader, _load, _ratio, block_schedule, ratio_interval
 
 CHANNELS = ("q1", "lateness_us")
 
@@ -171,3 +172,46 @@ def test_the_runs_script_names_the_line_a_run_did_not_print() -> None:
     no_controller = "\n".join(line for line in _run_text(8.0).splitlines() if "ratio" not in line)
     run = parse_run(no_controller)
     assert run.ratio is None and run.ratio_verdict == "not measured"
+
+
+def test_the_load_sends_its_writes_as_well_formed_posts_beside_the_reads() -> None:
+    """The generator's hand-made HTTP: reads at their rate and, with ``writes_per_s``, session
+    notes as POSTs whose body arrives whole (a wrong Content-Length would hang or garble it)."""
+    seen: list[tuple[str, str, bytes]] = []
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                head = await reader.readuntil(b"\r\n\r\n")
+                lines = head.decode().split("\r\n")
+                method, path, _ = lines[0].split(" ")
+                length = 0
+                for line in lines[1:]:
+                    if line.lower().startswith("content-length:"):
+                        length = int(line.split(":")[1])
+                body = await reader.readexactly(length)
+                seen.append((method, path, body))
+                code = b"201 Created" if method == "POST" else b"200 OK"
+                writer.write(b"HTTP/1.1 " + code + b"\r\nContent-Length: 2\r\n\r\n{}")
+                await writer.drain()
+        except (asyncio.IncompleteReadError, ConnectionError):
+            writer.close()
+
+    async def run() -> tuple[list[float], int, dict[int, int], list[float]]:
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        writes: list[float] = []
+        ids = {"patients": ["p1"], "sessions": ["s1", "s2"]}
+        async with server:
+            lat, err, codes = await _load(
+                port, "Bearer x", ids, 40.0, 1.0, writes_per_s=10.0, write_latencies=writes
+            )
+        return lat, err, codes, writes
+
+    lat, errors, codes, writes = asyncio.run(run())
+    posts = [(p, b) for m, p, b in seen if m == "POST"]
+    assert len(lat) == 40 and len(writes) == 10 and errors == 0
+    assert codes == {200: 40, 201: 10}
+    assert len(posts) == 10
+    assert all(p in ("/api/v1/sessions/s1/events", "/api/v1/sessions/s2/events") for p, _ in posts)
+    assert {b for _, b in posts} == {b'{"text": "bench write"}'}

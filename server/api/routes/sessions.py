@@ -4,7 +4,8 @@ clinicians delete."""
 from __future__ import annotations
 
 import uuid
-from typing import Annotated, Literal
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal
 
 from fastapi import Query, Response, status
 from pydantic import StringConstraints
@@ -44,8 +45,13 @@ def controller_view(services: AppServices) -> crud.ControllerView:
     )
 
 
+def _controller_of(kwargs: Mapping[str, Any]) -> crud.ControllerView:
+    """What a session's readiness reads besides the database (the read cache's ``vary``)."""
+    return controller_view(kwargs["services"])
+
+
 @router.get("", response_model=SessionsPublic, summary="List sessions, newest first")
-@light_read
+@light_read(vary=_controller_of)
 def list_sessions(
     session: SessionDep,
     services: ServicesDep,
@@ -90,7 +96,7 @@ def create_session(
 @router.get(
     "/{session_id}", response_model=SessionPublic, responses=NOT_FOUND, summary="One session"
 )
-@light_read
+@light_read(vary=_controller_of)
 def get_session(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> SessionPublic:
@@ -104,7 +110,7 @@ def get_session(
     responses=NOT_FOUND,
     summary="Whether trials may start (fit recorded, don complete, no latched fault)",
 )
-@light_read
+@light_read(vary=_controller_of)
 def get_readiness(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> Readiness:
