@@ -121,12 +121,11 @@ def cache_key(
 
 def _read_cache(kwargs: Mapping[str, Any]) -> ReadCache | None:
     """The read cache of the database sessions among ``kwargs`` (None unless all share one)."""
-    caches = {id(v.info.get(READ_CACHE)): v.info.get(READ_CACHE) for v in kwargs.values()
-              if isinstance(v, Session)}  # fmt: skip
-    if len(caches) != 1:
+    caches = [v.info.get(READ_CACHE) for v in kwargs.values() if isinstance(v, Session)]
+    first = caches[0] if caches else None
+    if not isinstance(first, ReadCache) or any(c is not first for c in caches):
         return None
-    cache = next(iter(caches.values()))
-    return cache if isinstance(cache, ReadCache) else None
+    return first
 
 
 def runs_on_loop(func: Callable[..., Any], kwargs: Mapping[str, Any]) -> bool:
@@ -156,7 +155,10 @@ def on_worker_thread(func: Callable[..., Any]) -> Callable[..., Any]:
             key = cache_key(func, kwargs, light.vary) if cache is not None else None
             if cache is None or key is None:
                 return func(**kwargs)
-            return cache.get_or_compute(key, functools.partial(func, **kwargs))
+            # What the read takes from outside the database (``vary``) is read again after it:
+            # a result is kept only if that did not move while it was built.
+            again = (lambda: cache_key(func, kwargs, light.vary)) if light.vary else None
+            return cache.get_or_compute(key, functools.partial(func, **kwargs), key_after=again)
         return await run_in_threadpool(func, **kwargs)
 
     return endpoint

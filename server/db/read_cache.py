@@ -105,9 +105,17 @@ class ReadCache:
         """Rows kept now (:func:`weight_of` of every result)."""
         return self._rows
 
-    def get_or_compute(self, key: Hashable, compute: Callable[[], Any]) -> Any:
-        """The result filed under ``key`` for the current data version, else ``compute()``
-        (kept for later unless the version moved meanwhile; an exception is not kept)."""
+    def get_or_compute(
+        self,
+        key: Hashable,
+        compute: Callable[[], Any],
+        *,
+        key_after: Callable[[], Hashable] | None = None,
+    ) -> Any:
+        """The result filed under ``key`` for the current data version, else ``compute()``,
+        kept for later unless the version moved meanwhile, or ``key_after()`` (the key made
+        again once the result is built, when the key holds more than the arguments) differs
+        from ``key``. An exception is not kept."""
         version = self._version()
         with self._lock:
             if version != self._at:
@@ -120,6 +128,8 @@ class ReadCache:
                 return found[0]
             self.misses += 1
         value = compute()
+        if key_after is not None and key_after() != key:
+            return value
         weight = weight_of(value)
         with self._lock:
             if self._at == version and weight <= self._max and key not in self._entries:

@@ -19,7 +19,9 @@ from sqlalchemy import orm as sqlalchemy_orm
 from server.api import routing
 from server.api.deps import _api_routes
 from server.api.main import API_PREFIX, api_routers
+from server.api.routes import sessions as routes_sessions
 from server.crud import patients as patients_crud
+from server.crud import sessions as sessions_crud
 from server.db.engine import READ_CACHE, Database
 from server.db.models import User
 from server.db.read_cache import DataVersion, ReadCache, data_version_of, weight_of
@@ -77,6 +79,14 @@ def test_a_failed_read_is_not_kept_nor_a_read_that_a_commit_overtook() -> None:
     assert cache.get_or_compute("a", overtaken) == "a@1 or newer"
     assert len(cache) == 1  # only b: a was read under version 1, which is gone
     assert cache.get_or_compute("a", lambda: "a@2") == "a@2"
+
+
+def test_a_result_is_not_kept_when_its_key_moved_while_it_was_built() -> None:
+    cache = ReadCache(_Version(), max_rows=100)
+    assert cache.get_or_compute("a", lambda: "built", key_after=lambda: "b") == "built"
+    assert len(cache) == 0
+    assert cache.get_or_compute("a", lambda: "built", key_after=lambda: "a") == "built"
+    assert cache.get_or_compute("a", lambda: pytest.fail("kept")) == "built"
 
 
 def test_the_cache_keeps_at_most_its_rows_and_drops_the_least_recently_used() -> None:
@@ -255,6 +265,30 @@ def test_readiness_from_the_cache_follows_the_controller(
     listed = next(x for x in page if x["id"] == s["id"])["readiness"]
     for answer in (readiness, one, listed):
         assert "controller fault latched" in answer["blocking"]
+
+
+def test_readiness_built_while_the_controller_changed_is_not_kept_for_the_old_state(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The fault latches while a readiness is being built: that answer (which shows it) must not
+    be kept under the state before, or it would be served once the fault is reset."""
+    headers = api.as_role("operator")
+    s = api.session()
+    state = SimpleNamespace(attached=True, alive=True, latched_fault=False)
+    monkeypatch.setattr(api.services, "monitor", SimpleNamespace(snapshot=lambda: state))
+    real = sessions_crud.readiness
+
+    def latching(**kwargs: Any) -> Any:
+        state.latched_fault = True
+        kwargs["controller"] = routes_sessions.controller_view(api.services)
+        return real(**kwargs)
+
+    monkeypatch.setattr(sessions_crud, "readiness", latching)
+    url = f"/api/v1/sessions/{s['id']}/readiness"
+    assert "controller fault latched" in api.client.get(url, headers=headers).json()["blocking"]
+    monkeypatch.setattr(sessions_crud, "readiness", real)
+    state.latched_fault = False  # reset, with nothing committed
+    assert "controller fault latched" not in api.client.get(url, headers=headers).json()["blocking"]
 
 
 def _light_routes() -> set[str]:
