@@ -46,6 +46,7 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Coroutine
 from pathlib import Path
 from typing import Any
 
@@ -246,6 +247,13 @@ def read_mix(ids: dict[str, list[str]], *, audit: bool = True) -> Choices:
     return choices
 
 
+async def _sleep_until(due: float) -> None:
+    """Sleep until ``due`` (``time.perf_counter`` seconds), if it is still ahead."""
+    delay = due - time.perf_counter()
+    if delay > 0:
+        await asyncio.sleep(delay)
+
+
 async def _load(
     port: int,
     auth: str,
@@ -270,17 +278,22 @@ async def _load(
     for conn in conns:
         pool.put_nowait(conn)
 
-    async def one(path: str, due: float) -> None:
+    async def send(conn: _Conn, request: Coroutine[Any, Any, int], expect: int) -> None:
+        """Await one request on ``conn``, counting its status, and an error unless ``expect``."""
         nonlocal errors
-        conn = await pool.get()
         try:
-            status = await asyncio.wait_for(conn.get(path), timeout=5.0)
+            status = await asyncio.wait_for(request, timeout=5.0)
             codes[status] = codes.get(status, 0) + 1
-            if status != 200:
+            if status != expect:
                 errors += 1
         except (TimeoutError, OSError, asyncio.IncompleteReadError, ValueError):
             errors += 1
             conn.close()
+
+    async def one(path: str, due: float) -> None:
+        conn = await pool.get()
+        try:
+            await send(conn, conn.get(path), 200)
         finally:
             pool.put_nowait(conn)
         # Latency from when the request was due (open loop: waiting for a connection counts).
@@ -289,24 +302,14 @@ async def _load(
             trail.append((due, latencies[-1], path))
 
     async def writes() -> None:
-        nonlocal errors
         conn = _Conn("127.0.0.1", port, auth)
         body = b'{"text": "bench write"}'
         begin = time.perf_counter()
         for i in range(int(writes_per_s * seconds)):
             due = begin + i / writes_per_s
-            delay = due - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
+            await _sleep_until(due)
             path = f"/api/v1/sessions/{random.choice(ids['sessions'])}/events"
-            try:
-                status = await asyncio.wait_for(conn.post_json(path, body), timeout=5.0)
-                codes[status] = codes.get(status, 0) + 1
-                if status != 201:
-                    errors += 1
-            except (TimeoutError, OSError, asyncio.IncompleteReadError, ValueError):
-                errors += 1
-                conn.close()
+            await send(conn, conn.post_json(path, body), 201)
             if write_latencies is not None:
                 write_latencies.append(time.perf_counter() - due)
         conn.close()
@@ -315,9 +318,7 @@ async def _load(
     start = time.perf_counter()
     for i in range(int(rate * seconds)):
         due = start + i / rate
-        delay = due - time.perf_counter()
-        if delay > 0:
-            await asyncio.sleep(delay)
+        await _sleep_until(due)
         path = random.choices(choices, weights)[0][1]()
         tasks.append(asyncio.create_task(one(path, due)))
     await asyncio.gather(*tasks)
