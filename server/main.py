@@ -21,6 +21,7 @@ from server import __version__
 from server.api.allow import AllowHeaderMiddleware
 from server.api.deps import CloseSessionsMiddleware, annotate_roles
 from server.api.errors import install_error_handlers
+from server.api.limits import BodyLimitMiddleware
 from server.api.main import API_PREFIX, api_routers
 from server.core.config import Settings
 from server.services import AppServices, build_services, default_controller_command
@@ -124,6 +125,7 @@ def create_app(
     for router in api_routers:
         app.include_router(router, prefix=API_PREFIX)
     annotate_roles(app)
+    app.add_middleware(BodyLimitMiddleware)  # 413/408 before a body is parsed (limits.py)
     app.add_middleware(CloseSessionsMiddleware)
     app.add_middleware(AllowHeaderMiddleware, openapi=app.openapi)
     return app

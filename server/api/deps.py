@@ -51,6 +51,7 @@ __all__ = [
     "SessionDep",
     "ViewerUser",
     "annotate_roles",
+    "authenticate_before_body",
     "required_role",
 ]
 
@@ -230,6 +231,23 @@ async def get_principal_now(
     if found is None:
         found = _look_up(services, token, key)
     return _principal(request, background, services, found, via)
+
+
+async def authenticate_before_body(request: Request, role: Role | None, *, now: bool) -> None:
+    """401/403 for a request that would not be admitted to a route needing ``role`` (None: any
+    login), before its body is read (server/api/routing.py): a body is parsed on the event
+    loop, holding the interpreter lock, and a client without a valid login must not get that
+    far. The route's own login dependency then finds the login in the auth cache. ``now``: as
+    :func:`get_principal_now`, never wait for a worker thread."""
+    services, token, via, key = _presented(request, await _bearer(request))
+    found = services.auth_cache.get(key)
+    if found is None:
+        found = _look_up(services, token, key) if now else await run_in_threadpool(
+            _look_up, services, token, key
+        )
+    principal, _ = _admit(request, services, found, via)
+    if role is not None and Role.parse(principal.user.role) < role:
+        raise HTTPException(status_code=403, detail=f"this needs the {role.label} role or higher")
 
 
 CurrentPrincipal = Annotated[Principal, Depends(get_principal)]

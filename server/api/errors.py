@@ -10,7 +10,9 @@ A protocol's problems are all reported at once, each with ``input`` (the value a
 
 from __future__ import annotations
 
+import itertools
 import logging
+import math
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -33,35 +35,75 @@ __all__ = ["install_error_handlers", "validation_detail"]
 logger = logging.getLogger(__name__)
 
 
-def _plain(value: Any) -> Any:
-    if value is None or isinstance(value, bool | int | float | str):
+#: How much of a rejected value a 422 echoes back: a few levels, items and characters. The
+#: value may be anything a client sent (a document nested 900 levels deep, a megabyte of text,
+#: NaN, a lone surrogate); the echo must stay small and always encodable.
+ECHO_DEPTH = 2
+ECHO_ITEMS = 10
+ECHO_CHARS = 200
+#: At most this many errors are listed in one 422 (and a last item says how many were left out).
+MAX_ERRORS = 100
+
+
+def _text(value: str) -> str:
+    """``value`` cut to :data:`ECHO_CHARS`, a lone surrogate written as its escape (``\\ud800``),
+    so that the answer encodes as UTF-8."""
+    if len(value) > ECHO_CHARS:
+        value = value[:ECHO_CHARS] + "..."
+    return value.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _plain(value: Any, depth: int = 0) -> Any:
+    """A bounded, JSON-safe echo of ``value`` (recursion at most :data:`ECHO_DEPTH` deep)."""
+    if value is None or isinstance(value, bool | int):
         return value
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    return str(value)
+    if isinstance(value, float):
+        return value if math.isfinite(value) else str(value)
+    if isinstance(value, str):
+        return _text(value)
+    if isinstance(value, list | tuple | dict):
+        if depth >= ECHO_DEPTH:
+            return f"({type(value).__name__} of {len(value)} items)"
+        if isinstance(value, dict):
+            items = list(itertools.islice(value.items(), ECHO_ITEMS))
+            out: Any = {_text(str(k)): _plain(v, depth + 1) for k, v in items}
+            if len(value) > ECHO_ITEMS:
+                out["..."] = f"{len(value) - ECHO_ITEMS} more keys"
+            return out
+        out = [_plain(v, depth + 1) for v in value[:ECHO_ITEMS]]
+        if len(value) > ECHO_ITEMS:
+            out.append(f"... {len(value) - ECHO_ITEMS} more items")
+        return out
+    return _text(str(value))
 
 
 def validation_detail(errors: Any) -> list[dict[str, Any]]:
-    """Pydantic/FastAPI errors as JSON-safe dicts with a ``field`` path."""
+    """Pydantic/FastAPI errors as JSON-safe dicts with a ``field`` path; the rejected input and
+    the bounds echoed in bounded form (:func:`_plain`), at most :data:`MAX_ERRORS` of them."""
+    errors = list(errors)
     out = []
-    for err in errors:
-        loc = [x if isinstance(x, int) else str(x) for x in err.get("loc", ())]
+    for err in errors[:MAX_ERRORS]:
+        loc = [x if isinstance(x, int) else _text(str(x)) for x in err.get("loc", ())]
         item: dict[str, Any] = {
             "loc": loc,
-            "msg": str(err.get("msg", "")),
-            "type": str(err.get("type", "value_error")),
+            "msg": _text(str(err.get("msg", ""))),
+            "type": _text(str(err.get("type", "value_error"))),
             "field": ".".join(str(x) for x in loc),
         }
         if "input" in err:
-            inp = _plain(err["input"])
-            if isinstance(inp, str) and len(inp) > 200:
-                inp = inp[:200] + "..."
-            item["input"] = inp
+            item["input"] = _plain(err["input"])
         if err.get("ctx"):
             item["ctx"] = _plain(err["ctx"])
         out.append(item)
+    if len(errors) > MAX_ERRORS:
+        out.append(
+            {
+                "loc": ["body"],
+                "msg": f"{len(errors) - MAX_ERRORS} more errors are not listed",
+                "type": "too_many_errors",
+                "field": "body",
+            }
+        )
     return out
 
 

@@ -37,15 +37,19 @@ import enum
 import functools
 import inspect
 import uuid
-from collections.abc import Callable, Hashable, Mapping
+from collections.abc import Callable, Coroutine, Hashable, Mapping
 from dataclasses import dataclass
 from typing import Any, TypeVar, overload
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request, Response, params
+from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
+from server.api.deps import authenticate_before_body, get_principal_now, required_role
+from server.api.limits import TOO_LARGE, parse_json_body
+from server.core.roles import Role
 from server.db.engine import READ_CACHE, READS_NEVER_WAIT
 from server.db.models import User
 from server.db.read_cache import ReadCache
@@ -166,10 +170,62 @@ def on_worker_thread(func: Callable[..., Any]) -> Callable[..., Any]:
 
 class WorkerThreadRoute(APIRoute):
     """An API route whose plain endpoint runs on a worker thread (or, a light read, on the loop),
-    its response on the loop."""
+    its response on the loop.
+
+    A route that takes a body authenticates the request before the body is read (401/403 for a
+    body nobody will look at: FastAPI itself reads and parses the body before it solves any
+    dependency), then parses a JSON body with :func:`~server.api.limits.parse_json_body`
+    (bounded cost; NaN, Infinity, lone surrogates refused with the field path). Its OpenAPI
+    operation lists the 413 of :class:`~server.api.limits.BodyLimitMiddleware`."""
 
     def __init__(self, path: str, endpoint: Callable[..., Any], **kwargs: Any) -> None:
         super().__init__(path, on_worker_thread(endpoint), **kwargs)
+        if self.body_field is not None:
+            self.responses = {**self.responses, **TOO_LARGE}
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+        if self.body_field is None:
+            return handler
+        form = isinstance(self.body_field.field_info, params.Form)
+        # Found on the first request: the dependant is complete only once the route is built.
+        login: list[tuple[Role | None, bool] | None] = []
+
+        async def body_route(request: Request) -> Response:
+            if not login:
+                calls = _calls(self.dependant)
+                needs = required_role(self) is not None
+                login.append((required_role(self), get_principal_now in calls) if needs else None)
+            headers = request.headers
+            has_body = "transfer-encoding" in headers or headers.get("content-length", "0") != "0"
+            if has_body and login[0] is not None:
+                role, now = login[0]
+                await authenticate_before_body(request, role, now=now)
+            if has_body and not form and _is_json(headers.get("content-type")):
+                # FastAPI's body reading then takes the parsed document as it is (Request.json
+                # keeps it in ``_json``) instead of parsing the body again with json.loads.
+                request._json = parse_json_body(await request.body())  # type: ignore[attr-defined]
+            return await handler(request)
+
+        return body_route
+
+
+def _calls(dependant: Dependant) -> set[Any]:
+    """Every dependency function of ``dependant``, at any depth."""
+    found = {dependant.call}
+    for sub in dependant.dependencies:
+        found |= _calls(sub)
+    return found
+
+
+def _is_json(content_type: str | None) -> bool:
+    """Whether FastAPI reads a body of ``content_type`` as JSON (application/json, ...+json)."""
+    if not content_type:
+        return False
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (
+        media.startswith("application/") and media.endswith("+json")
+    )
 
 
 def api_router(**kwargs: Any) -> APIRouter:
