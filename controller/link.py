@@ -1397,6 +1397,11 @@ class LinkClient(_Segment):
             return math.inf
         return (time.monotonic_ns() - int(v.server_beat[1])) * 1e-9
 
+    @property
+    def server_beats(self) -> int:
+        """Number of server beats made on this segment, by any client (0 before the first)."""
+        return int(self._require_open().server_beat[0])
+
     def controller_heartbeat_age_s(self) -> float:
         """Seconds since the controller's last beat; inf if it never beat."""
         v = self._require_open()
@@ -1494,7 +1499,52 @@ class LinkClient(_Segment):
         ------
         TimeoutError
             No acknowledgement in time (the message names the station and the command).
+
+        The mailbox stays locked until the answer (or the time-out), so that no other client
+        overwrites the command before the controller has read it. :meth:`post_command` and
+        :meth:`ack_of` do the two halves apart.
         """
+        kind, values, timeout_s = self._check_command(kind, payload, timeout_s)
+        deadline = time.monotonic() + timeout_s
+        with self._region_lock("mailbox", deadline):
+            seq = self._write_mailbox(kind, values)
+            return self._wait_ack(seq, kind, deadline, timeout_s)
+
+    def post_command(
+        self,
+        kind: CommandKind | int,
+        payload: Sequence[float] | npt.NDArray[np.float64] = (),
+        timeout_s: float = 1.0,
+    ) -> int:
+        """Write a command into the mailbox and return its seq at once, without waiting for
+        the acknowledgement (:meth:`ack_of` reads it).
+
+        The mailbox is locked only for the write, waiting at most ``timeout_s`` for a client
+        that holds it (:class:`TimeoutError`). A later command may overwrite this one before
+        the controller has read it (:attr:`mailbox_seq` then differs): the caller decides
+        whether to write it again. The server posts the e-stop this way, so that it is in the
+        mailbox when a stalled controller runs again, whatever it answers.
+        """
+        kind, values, timeout_s = self._check_command(kind, payload, timeout_s)
+        with self._region_lock("mailbox", time.monotonic() + timeout_s):
+            return self._write_mailbox(kind, values)
+
+    def ack_of(self, seq: int) -> Ack | None:
+        """The acknowledgement of the command ``seq`` if it is the newest one; never waits."""
+        self._require_open()
+        return self._read_ack(seq)
+
+    @property
+    def mailbox_seq(self) -> int:
+        """The seq of the newest command written into the mailbox (0 before the first)."""
+        return int(self._require_open().mbox_u64[1])
+
+    def _check_command(
+        self,
+        kind: CommandKind | int,
+        payload: Sequence[float] | npt.NDArray[np.float64],
+        timeout_s: float,
+    ) -> tuple[CommandKind, npt.NDArray[np.float64], float]:
         try:
             kind = CommandKind(kind)
         except ValueError:
@@ -1515,29 +1565,34 @@ class LinkClient(_Segment):
             raise ValueError(f"payload has {values.size} values; allowed <= {k_max} values")
         if not np.all(np.isfinite(values)):
             raise ValueError(f"payload {values.tolist()} has non-finite values; allowed: finite")
+        return kind, values, timeout_s
+
+    def _write_mailbox(self, kind: CommandKind, values: npt.NDArray[np.float64]) -> int:
+        """Write a command (the caller holds the mailbox's region lock); return its seq."""
         v = self._require_open()
-        deadline = time.monotonic() + timeout_s
-        with self._region_lock("mailbox", deadline):
-            version = int(v.mbox_u64[0])
-            seq = int(v.mbox_u64[1]) + 1
-            v.mbox_u64[0] = version + 1  # odd: the controller leaves it alone
-            v.mbox_u32[0] = int(kind)
-            v.mbox_u32[1] = values.size
-            v.mbox_payload[: values.size] = values
-            v.mbox_payload[values.size :] = 0.0
-            v.mbox_u64[1] = seq
-            v.mbox_u64[0] = version + 2  # published
-            while True:
-                ack = self._read_ack(seq)
-                if ack is not None:
-                    return ack
-                if time.monotonic() >= deadline:
-                    raise TimeoutError(
-                        f"station {self.station!r}: no acknowledgement of command {kind.name} "
-                        f"(seq {seq}) within {timeout_s:g} s; is the controller (pid "
-                        f"{self.info.controller_pid}) running?"
-                    )
-                time.sleep(_ACK_POLL_S)
+        version = int(v.mbox_u64[0])
+        seq = int(v.mbox_u64[1]) + 1
+        v.mbox_u64[0] = version + 1  # odd: the controller leaves it alone
+        v.mbox_u32[0] = int(kind)
+        v.mbox_u32[1] = values.size
+        v.mbox_payload[: values.size] = values
+        v.mbox_payload[values.size :] = 0.0
+        v.mbox_u64[1] = seq
+        v.mbox_u64[0] = version + 2  # published
+        return seq
+
+    def _wait_ack(self, seq: int, kind: CommandKind, deadline: float, timeout_s: float) -> Ack:
+        while True:
+            ack = self._read_ack(seq)
+            if ack is not None:
+                return ack
+            if time.monotonic() >= deadline:
+                raise TimeoutError(
+                    f"station {self.station!r}: no acknowledgement of command {kind.name} "
+                    f"(seq {seq}) within {timeout_s:g} s; is the controller (pid "
+                    f"{self.info.controller_pid}) running?"
+                )
+            time.sleep(_ACK_POLL_S)
 
     def _read_ack(self, seq: int) -> Ack | None:
         v = self._v

@@ -5,15 +5,36 @@
 * attaches to the station's segment (:meth:`controller.link.LinkClient.attach`) and attaches
   again when the controller restarts (``replaced()``);
 * beats the server heartbeat every 20 ms (the controller trips ``HEARTBEAT_LOST`` in ARMED and
-  RUNNING after 0.1 s of silence), unless an e-stop could not be delivered: then the heartbeat
-  is withheld for :data:`ESTOP_HEARTBEAT_HOLD_S` so that the controller trips on its own;
+  RUNNING after 0.1 s of silence), except while an e-stop is latched (below);
 * drains the telemetry ring at 10 Hz and keeps the figures ``GET /api/v1/status`` shows: the
   safety state, mode and faults of the newest sample, and the tick timing over the last 10 s and
   since start (samples, missed deadlines and their rate, lateness percentiles, lost samples).
 
 API requests never touch the link for reading: they get the newest :class:`StationSnapshot`,
-replaced whole by the thread (no lock on the read path). Commands (e-stop, reset) go through
-:meth:`StationMonitor.send` on the request's thread.
+replaced whole by the thread (no lock on the read path). Commands go through
+:meth:`StationMonitor.send` on the request's thread; it waits for the acknowledgement without
+holding the mailbox, so that an e-stop never waits behind another command.
+
+The e-stop (:meth:`StationMonitor.estop`) does everything it can, whatever state the
+controller is in, stalled or absent included:
+
+1. it latches the server's e-stop: from this moment the heartbeat is withheld, so that an
+   ARMED or RUNNING controller trips ``HEARTBEAT_LOST`` the moment it runs again (its watchdog
+   compares the age of the last beat with its timeout at every tick, a resumed tick included);
+2. it writes ESTOP into the mailbox of the station's segment if there is one, and waits up to
+   0.25 s for the acknowledgement. A controller that is stopped (SIGSTOP, a stalled machine)
+   reads it at its first tick when it runs again, before its safety check;
+3. until the controller has acknowledged it, the monitor thread keeps the ESTOP in the mailbox
+   (it writes it again if the mailbox was overwritten by another process, or into the segment
+   of a controller that appears or restarts) and refuses every other command, which would
+   overwrite it. Once acknowledged, only the commands that make things safer (``STOP``,
+   ``ABORT``, ``POWER_OFF``) pass until the reset.
+
+The latch lasts until an operator resets (:meth:`StationMonitor.release_estop`, called by
+``POST /status/reset-fault`` before it sends ``RESET_FAULT``): the heartbeat then resumes, and
+the reset is sent once the controller has seen fresh beats (two of its ticks). The reset is
+refused while the controller is not connected or has not acknowledged the ESTOP yet: the
+latch stays.
 
 Channel names come from the segment header. The monitor looks for these (first match wins;
 missing ones are reported as unknown, never guessed):
@@ -38,31 +59,41 @@ controller started; otherwise it is since this server attached (``since`` says w
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
+import fcntl
+import json
 import logging
 import math
 import os
+import socket
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from controller.device import DT_S
-from controller.link import Ack, CommandKind, LinkClient, LinkError
+from controller.link import Ack, CommandKind, LinkClient, LinkError, pid_alive, segment_path
 from controller.safety import Fault, SafetyState
 
 __all__ = [
     "CHANNEL_ALIASES",
-    "ESTOP_HEARTBEAT_HOLD_S",
     "MODES",
+    "SAFER_COMMANDS",
+    "EstopLatchedError",
     "EstopResult",
+    "StationLockError",
     "StationMonitor",
     "StationSnapshot",
     "TimingWindow",
     "fault_names",
+    "station_lock_holder",
+    "station_lock_path",
+    "take_station_lock",
     "timing_of",
 ]
 
@@ -80,14 +111,173 @@ CHANNEL_ALIASES: dict[str, tuple[str, ...]] = {
     "missed_flag": ("tick_missed", "deadline_missed", "tick_late"),
     "missed_total": ("missed_deadlines", "deadline_misses", "overruns"),
 }
-#: How long the heartbeat is withheld after an e-stop that was not acknowledged, s.
-ESTOP_HEARTBEAT_HOLD_S = 1.0
+#: Commands that still pass while the e-stop is latched (and acknowledged): they make things safer.
+SAFER_COMMANDS = frozenset({CommandKind.STOP, CommandKind.ABORT, CommandKind.POWER_OFF})
+#: How long writing the ESTOP waits for a client of another process that holds the mailbox, s
+#: (the monitor thread tries again every beat period).
+_ESTOP_WRITE_WAIT_S = 0.02
 _WINDOW_S = 10.0
 
 
 def fault_names(bits: int) -> list[str]:
     """The names of the :class:`controller.safety.Fault` flags set in ``bits``."""
     return [f.name for f in Fault if f.value and bits & f.value and f.name is not None]
+
+
+# ---- one server per station --------------------------------------------------------------
+
+
+class StationLockError(ValueError):
+    """Another server serves the station, or its previous server is not provably gone."""
+
+
+def station_lock_path(station: str) -> Path:
+    """``/dev/shm/limpact-<station>.server``: held (``flock``) by the station's server."""
+    seg = segment_path(station)
+    return seg.with_name(seg.name + ".server")
+
+
+def _process_start(pid: int) -> int | None:
+    """The start time of process ``pid`` in clock ticks since boot (Linux), to tell a pid
+    from a later process that got the same number."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text(encoding="ascii", errors="replace")
+        return int(stat[stat.rfind(")") + 2 :].split()[19])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _holder_record(fd: int) -> dict[str, object]:
+    try:
+        got = json.loads(os.pread(fd, 4096, 0).decode("utf-8", errors="replace") or "{}")
+    except ValueError:
+        return {}
+    return got if isinstance(got, dict) else {}
+
+
+def _describe(rec: dict[str, object]) -> str:
+    return (
+        f"pid {rec.get('pid', '?')} on {rec.get('host', '?')}, data directory "
+        f"{rec.get('data_dir', '?')}, since {rec.get('started_utc', '?')}"
+    )
+
+
+def _same_process_runs(rec: dict[str, object]) -> bool:
+    pid = rec.get("pid")
+    if not isinstance(pid, int) or not pid_alive(pid):
+        return False
+    start = rec.get("process_start")
+    return start is None or _process_start(pid) in (None, start)
+
+
+def _beaten_by_someone(station: str, watch_s: float) -> int | None:
+    """The pid of the station's live controller if some client still beats its server
+    heartbeat (the beat counter moves within ``watch_s``), else None."""
+    try:
+        client = LinkClient.attach(station)
+    except (FileNotFoundError, LinkError, OSError):
+        return None
+    try:
+        if not client.controller_alive(0.5):
+            return None
+        beats = client.server_beats
+        end = time.monotonic() + watch_s
+        while time.monotonic() < end:
+            if client.server_beats != beats:
+                return client.info.controller_pid
+            time.sleep(0.01)
+        return None
+    finally:
+        client.detach()
+
+
+def station_lock_holder(station: str) -> int | None:
+    """The pid of the server that holds ``station`` (this process included), or None."""
+    try:
+        fd = os.open(station_lock_path(station), os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _holder_record(fd).get("pid")
+            return pid if isinstance(pid, int) else -1
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+def take_station_lock(
+    station: str, data_dir: Path, *, exit_wait_s: float = 2.0, beat_watch_s: float = 0.3
+) -> int:
+    """Make this process the one server of ``station``; return the descriptor that holds it.
+
+    The lock is an exclusive ``flock`` on :func:`station_lock_path`, held for the process's
+    lifetime (the kernel drops it when the process dies, a kill -9 included), with the holder
+    written in it (pid and its start time, host, data directory, since when). A controller left
+    on the station may then be adopted only because its previous server is provably gone:
+
+    1. its lock is free (else: refused, naming the holder);
+    2. its pid no longer runs (the same pid with the same start time; a server that released
+       the lock while exiting gets ``exit_wait_s``);
+    3. nothing still beats the server heartbeat of the station's live controller (watched for
+       ``beat_watch_s``; a server of an older version, or a tool, that holds no lock).
+
+    Raises
+    ------
+    StationLockError
+        One of these does not hold; the message says who holds the station.
+    """
+    path = station_lock_path(station)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _describe(_holder_record(fd))
+            raise StationLockError(
+                f"station {station!r} is served by another server ({holder}); allowed: one "
+                "server per station: stop that server first, or use another --station"
+            ) from None
+        previous = _holder_record(fd)
+        end = time.monotonic() + exit_wait_s
+        while _same_process_runs(previous):
+            if time.monotonic() >= end:
+                raise StationLockError(
+                    f"station {station!r}: its previous server ({_describe(previous)}) still "
+                    "runs although it released the station; allowed: one server per station: "
+                    "stop that process first"
+                )
+            time.sleep(0.05)
+        beaten = _beaten_by_someone(station, beat_watch_s)
+        if beaten is not None:
+            raise StationLockError(
+                f"station {station!r}: something still beats the server heartbeat of its "
+                f"controller (pid {beaten}) although no server holds the station (last holder: "
+                f"{_describe(previous) if previous else 'none'}); allowed: one server per "
+                "station: stop that process first"
+            )
+        record = {
+            "pid": os.getpid(),
+            "process_start": _process_start(os.getpid()),
+            "host": socket.gethostname(),
+            "data_dir": str(Path(data_dir).resolve()),
+            "started_utc": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        }
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(record).encode(), 0)
+    except BaseException:
+        os.close(fd)
+        raise
+    if previous:
+        logger.info(
+            "station %r: its previous server (%s) is gone: lock free, process gone, no heartbeat",
+            station,
+            _describe(previous),
+        )
+    return fd
 
 
 @dataclass(frozen=True)
@@ -125,6 +315,8 @@ class StationSnapshot:
     last_10s: TimingWindow | None = None
     since_start: TimingWindow | None = None
     heartbeat_withheld: bool = False
+    estop_latched_at: dt.datetime | None = None
+    estop_acknowledged: bool = False
     error: str | None = None
     updated_monotonic: float = field(default_factory=time.monotonic)
 
@@ -141,12 +333,39 @@ class StationSnapshot:
 
 @dataclass(frozen=True)
 class EstopResult:
-    """What became of an e-stop request."""
+    """What an e-stop press did (see the module doc)."""
 
-    delivered: bool
+    #: ESTOP is in the mailbox of the station's segment (False: there is no segment).
+    written: bool
+    #: The controller acknowledged it within the wait (it is in ESTOP).
+    acknowledged: bool
     accepted: bool
     reason: str
+    #: Always True: the heartbeat is withheld until the reset.
     heartbeat_withheld: bool
+    controller_pid: int | None = None
+    #: Whether the controller's beat was fresh when the e-stop was pressed.
+    controller_alive: bool = False
+
+
+class EstopLatchedError(LinkError):
+    """The server's e-stop is latched: the command is refused, or the latch must stay."""
+
+
+@dataclass
+class _EstopLatch:
+    """The server's e-stop from the press to the reset (guarded by the monitor's lock)."""
+
+    pressed_monotonic: float
+    pressed_utc: dt.datetime
+    presses: int = 1
+    client: LinkClient | None = None  # the segment ESTOP was written into
+    seq: int = 0
+    ack: Ack | None = None
+    write_error: str | None = None
+
+    def acknowledged_by(self, client: LinkClient | None) -> bool:
+        return client is not None and self.client is client and self.ack is not None
 
 
 class _Columns:
@@ -254,8 +473,12 @@ class StationMonitor:
         beat_period_s: float = 0.02,
         read_period_s: float = 0.1,
         alive_timeout_s: float = 0.5,
+        station_lock: int | None = None,
     ) -> None:
         self.station = station
+        # The descriptor of take_station_lock(): released by stop(), after the supervisor has
+        # stopped the controller, so that the next server may adopt only what is left.
+        self._station_lock = station_lock
         self._attach = attach
         self._beat_period_s = beat_period_s
         self._read_period_s = read_period_s
@@ -265,7 +488,9 @@ class StationMonitor:
         self._snapshot = StationSnapshot(station=station, attached=False, alive=False)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._withhold_until = 0.0
+        self._estop: _EstopLatch | None = None
+        self._estop_lock = threading.Lock()
+        self._send_lock = threading.Lock()
         self._reset_stats()
 
     # ---- lifetime -----------------------------------------------------------------------
@@ -281,7 +506,7 @@ class StationMonitor:
         self._thread.start()
 
     def stop(self) -> None:
-        """Stop the thread and detach."""
+        """Stop the thread, detach, and release the station lock (if it holds it)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
@@ -294,6 +519,10 @@ class StationMonitor:
             with contextlib.suppress(Exception):
                 old.detach()
         self._retired.clear()
+        if self._station_lock is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._station_lock)
+            self._station_lock = None
 
     def snapshot(self) -> StationSnapshot:
         """The newest figures (never waits)."""
@@ -308,28 +537,173 @@ class StationMonitor:
 
         Raises
         ------
+        EstopLatchedError
+            The e-stop is latched: it has not reached the controller yet (no command may
+            overwrite it), or ``kind`` is not one of :data:`SAFER_COMMANDS`.
         LinkError
-            Not attached to a live controller.
+            Not attached to a live controller, or an e-stop overwrote the command.
         TimeoutError
             No acknowledgement in time.
         """
         client = self._client
         if client is None or not self._snapshot.alive:
             raise LinkError(f"station {self.station!r}: no live controller attached")
-        return client.send_command(kind, payload, timeout_s)
+        deadline = time.monotonic() + timeout_s
+        if not self._send_lock.acquire(timeout=timeout_s):
+            raise TimeoutError(
+                f"station {self.station!r}: another command kept the mailbox for {timeout_s:g} s"
+            )
+        try:
+            with self._estop_lock:
+                self._refuse_while_latched(kind, client)
+                seq = client.post_command(kind, payload, timeout_s)
+            while True:
+                ack = client.ack_of(seq)
+                if ack is not None:
+                    return ack
+                if client.mailbox_seq != seq:
+                    raise LinkError(
+                        f"station {self.station!r}: {kind.name} was overwritten by an e-stop "
+                        "before the controller read it"
+                    )
+                if time.monotonic() >= deadline:
+                    raise TimeoutError(
+                        f"station {self.station!r}: no acknowledgement of command {kind.name} "
+                        f"(seq {seq}) within {timeout_s:g} s; is the controller (pid "
+                        f"{client.info.controller_pid}) running?"
+                    )
+                time.sleep(50e-6)
+        finally:
+            self._send_lock.release()
+
+    def _refuse_while_latched(self, kind: CommandKind, client: LinkClient) -> None:
+        latch = self._estop
+        if latch is None:
+            return
+        if not latch.acknowledged_by(client):
+            raise EstopLatchedError(
+                f"{kind.name} refused: an e-stop is waiting in the mailbox for the controller "
+                "to read it; nothing may overwrite it"
+            )
+        if kind not in SAFER_COMMANDS:
+            raise EstopLatchedError(
+                f"{kind.name} refused: the e-stop is latched (pressed at "
+                f"{latch.pressed_utc:%H:%M:%S} UTC); reset it first"
+            )
 
     def estop(self, timeout_s: float = 0.25) -> EstopResult:
-        """Send ESTOP; if it is not acknowledged, withhold the heartbeat so the controller trips."""
+        """Latch the e-stop (heartbeat withheld until the reset), write ESTOP into the
+        station's mailbox and wait up to ``timeout_s`` for the acknowledgement; never raises.
+        See the module doc."""
+        now = time.monotonic()
+        with self._estop_lock:
+            if self._estop is None:
+                self._estop = _EstopLatch(now, dt.datetime.now(dt.UTC))
+            else:
+                self._estop.presses += 1
+            latch = self._estop
+        snap = self._snapshot
+        logger.warning(
+            "e-stop pressed on station %r: heartbeat withheld until the reset", self.station
+        )
+        deadline = now + timeout_s
         client = self._client
-        if client is None or not self._snapshot.alive:
-            return EstopResult(False, False, "no live controller attached", False)
+        while True:
+            client = self._client
+            with self._estop_lock:
+                if client is not None:
+                    self._deliver_estop(client, latch)
+                done = latch.acknowledged_by(client)
+            if done or time.monotonic() >= deadline:
+                break
+            time.sleep(100e-6)
+        with self._estop_lock:
+            written = client is not None and latch.client is client and latch.seq > 0
+            ack = latch.ack if latch.acknowledged_by(client) else None
+            error = latch.write_error
+        if ack is not None:
+            reason = ack.reason
+        elif written:
+            reason = (
+                f"the controller did not acknowledge within {timeout_s:g} s; ESTOP waits in "
+                "its mailbox for its next tick"
+            )
+        elif client is None:
+            reason = f"station {self.station!r} has no controller link segment"
+        else:
+            reason = f"ESTOP could not be written into the mailbox: {error}"
+        return EstopResult(
+            written=written,
+            acknowledged=ack is not None,
+            accepted=ack is not None and ack.accepted,
+            reason=reason,
+            heartbeat_withheld=True,
+            controller_pid=client.info.controller_pid if client is not None else None,
+            controller_alive=snap.attached and snap.alive,
+        )
+
+    def _deliver_estop(self, client: LinkClient, latch: _EstopLatch) -> None:
+        """Keep the latched ESTOP in ``client``'s mailbox until it is acknowledged (called
+        with the lock held; the write waits at most :data:`_ESTOP_WRITE_WAIT_S`)."""
+        if latch.client is client and latch.seq:
+            if latch.ack is not None:
+                return
+            try:
+                ack = client.ack_of(latch.seq)
+                if ack is not None:
+                    latch.ack = ack
+                    logger.warning(
+                        "station %r: the controller acknowledged the e-stop: %s",
+                        self.station,
+                        ack.reason,
+                    )
+                    return
+                if client.mailbox_seq == latch.seq:
+                    return  # still waiting for the controller's next tick
+            except (LinkError, OSError) as exc:
+                latch.write_error = str(exc)
+                return
         try:
-            ack = client.send_command(CommandKind.ESTOP, (), timeout_s)
+            seq = client.post_command(CommandKind.ESTOP, (), _ESTOP_WRITE_WAIT_S)
         except (TimeoutError, LinkError, OSError) as exc:
-            self._withhold_until = time.monotonic() + ESTOP_HEARTBEAT_HOLD_S
-            logger.error("e-stop not acknowledged (%s); withholding the heartbeat", exc)
-            return EstopResult(False, False, str(exc), True)
-        return EstopResult(True, ack.accepted, ack.reason, False)
+            latch.write_error = str(exc)
+            return
+        latch.client, latch.seq, latch.ack, latch.write_error = client, seq, None, None
+
+    def release_estop(self, timeout_s: float = 0.2) -> bool:
+        """Release a latched e-stop before a reset: resume the heartbeat and wait until the
+        controller has seen it (two of its ticks, at most ``timeout_s``). Returns False when
+        nothing was latched.
+
+        Raises
+        ------
+        EstopLatchedError
+            The controller is not connected, or has not acknowledged the ESTOP yet: the
+            latch stays.
+        """
+        with self._estop_lock:
+            latch = self._estop
+            if latch is None:
+                return False
+            client = self._client
+            if client is None or not self._snapshot.alive:
+                raise EstopLatchedError(
+                    "the e-stop stays latched: the controller is not connected (the heartbeat "
+                    "stays withheld and ESTOP is sent when it runs again)"
+                )
+            if not latch.acknowledged_by(client):
+                raise EstopLatchedError(
+                    "the e-stop stays latched: the controller has not acknowledged it yet "
+                    "(ESTOP waits in its mailbox); try again once it is in ESTOP"
+                )
+            self._estop = None
+            client.beat()
+        logger.warning("station %r: e-stop latch released; heartbeat resumed", self.station)
+        first = client.controller_tick
+        end = time.monotonic() + timeout_s
+        while client.controller_tick < first + 2 and time.monotonic() < end:
+            time.sleep(0.001)
+        return True
 
     # ---- the thread ---------------------------------------------------------------------
 
@@ -359,8 +733,12 @@ class StationMonitor:
                     next_attach = now + 0.25
                     client = self._try_attach()
                 if client is not None:
-                    if now >= self._withhold_until:
+                    latch = self._estop
+                    if latch is None:
                         client.beat()
+                    else:
+                        with self._estop_lock:
+                            self._deliver_estop(client, latch)
                     if now >= next_read:
                         next_read = now + self._read_period_s
                         self._drain(client, now)
@@ -397,13 +775,23 @@ class StationMonitor:
             with contextlib.suppress(Exception):
                 old.detach()
 
+    def _estop_view(self, client: LinkClient | None) -> tuple[dt.datetime | None, bool]:
+        """When the latched e-stop was pressed (None: not latched), and whether ``client``'s
+        controller acknowledged it."""
+        latch = self._estop
+        if latch is None:
+            return None, False
+        return latch.pressed_utc, latch.acknowledged_by(client)
+
     def _publish_detached(self, error: str | None) -> None:
+        latched_at, _ = self._estop_view(None)
         self._snapshot = StationSnapshot(
             station=self.station,
             attached=False,
             alive=False,
             error=error,
-            heartbeat_withheld=time.monotonic() < self._withhold_until,
+            heartbeat_withheld=latched_at is not None,
+            estop_latched_at=latched_at,
         )
 
     def _drain(self, client: LinkClient, now: float) -> None:
@@ -470,6 +858,7 @@ class StationMonitor:
             since=since,
         )
         age = client.controller_heartbeat_age_s()
+        latched_at, acknowledged = self._estop_view(client)
         return StationSnapshot(
             station=self.station,
             attached=True,
@@ -484,5 +873,7 @@ class StationMonitor:
             fault_bits=bits,
             last_10s=last,
             since_start=since_start,
-            heartbeat_withheld=time.monotonic() < self._withhold_until,
+            heartbeat_withheld=latched_at is not None,
+            estop_latched_at=latched_at,
+            estop_acknowledged=acknowledged,
         )

@@ -11,6 +11,7 @@ from server.schemas.common import Reason
 __all__ = [
     "CommandResult",
     "ControllerStatus",
+    "DiskPublic",
     "EstopPublic",
     "HealthPublic",
     "ReasonBody",
@@ -67,10 +68,23 @@ class ControllerStatus(BaseModel):
     mode: str | None
     faults: list[str]
     heartbeat_withheld: bool
+    estop_latched_at: dt.datetime | None = None
+    estop_acknowledged: bool = False
     last_10s: TimingPublic | None
     since_start: TimingPublic | None
     supervisor: SupervisorPublic | None
     error: str | None
+
+
+class DiskPublic(BaseModel):
+    """Free space where trials write (bytes; None when the directory cannot be read)."""
+
+    data_dir: str
+    data_free_bytes: int | None
+    recordings_dir: str
+    recordings_free_bytes: int | None
+    low_water_bytes: int  # a running trial is stopped below this on either disk
+    outcome_reserve_held: bool  # the data disk's space kept for outcomes (server/disk.py)
 
 
 class ServerStatus(BaseModel):
@@ -79,6 +93,7 @@ class ServerStatus(BaseModel):
     version: str
     database: str
     uptime_s: float
+    disk: DiskPublic
 
 
 class StatusPublic(BaseModel):
@@ -100,11 +115,45 @@ class SafetyPublic(BaseModel):
 
 
 class EstopPublic(BaseModel):
-    """The controller acknowledged the e-stop."""
+    """What an e-stop press did (200: the controller acknowledged it; 503: it did not, and
+    ``detail`` says what was done instead)."""
 
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "delivered": False,
+                    "accepted": False,
+                    "reason": "the controller did not acknowledge within 0.25 s; ESTOP waits "
+                    "in its mailbox for its next tick",
+                    "estop_written": True,
+                    "heartbeat_withheld": True,
+                    "press_recorded": True,
+                    "controller_pid": 4242,
+                    "controller_alive": False,
+                    "detail": "e-stop not acknowledged: ESTOP written to the mailbox: yes; "
+                    "heartbeat withheld until the reset: yes; press recorded: yes",
+                }
+            ]
+        }
+    )
+    #: The controller acknowledged the ESTOP (it is in ESTOP).
     delivered: bool
     accepted: bool
     reason: str
+    #: ESTOP is in the mailbox of the station's segment (a stalled controller reads it first
+    #: thing when it runs again).
+    estop_written: bool = False
+    #: The server withholds its heartbeat until the reset (an ARMED or RUNNING controller
+    #: trips HEARTBEAT_LOST).
+    heartbeat_withheld: bool = False
+    #: The press is in the audit trail (``controller.estop``) by the time of the answer.
+    press_recorded: bool = False
+    controller_pid: int | None = None
+    #: Whether the controller's beat was fresh at the press.
+    controller_alive: bool = False
+    #: With 503: what was done, in words.
+    detail: str | None = None
 
 
 class ReasonBody(BaseModel):

@@ -121,24 +121,69 @@ def test_estop_by_any_user_latches_and_blocks_the_session_until_reset(
     )
 
 
-def test_an_unacknowledged_estop_withholds_the_heartbeat(live: Api, fake: FakeController) -> None:
+def test_an_unacknowledged_estop_withholds_the_heartbeat_until_the_reset(
+    live: Api, fake: FakeController
+) -> None:
     fake.answer_commands = False
     r = live.client.post("/api/v1/status/estop", headers=live.as_role("viewer"))
-    assert r.status_code == 503 and "heartbeat is withheld" in r.json()["detail"]
+    assert r.status_code == 503, r.text
+    body = r.json()
+    assert body["estop_written"] and body["heartbeat_withheld"] and body["press_recorded"]
+    assert not body["delivered"] and "heartbeat withheld until the reset: yes" in body["detail"]
     beats = fake.link.server_beats
-    time.sleep(0.3)
+    time.sleep(1.5)  # longer than the old 1 s hold: withheld until the reset now
     assert fake.link.server_beats == beats  # silent: an armed controller would trip
-    assert fake.link.server_heartbeat_age_s(time.monotonic_ns()) >= 0.25
+    assert fake.link.server_heartbeat_age_s(time.monotonic_ns()) >= 1.4
     assert _status(live)["heartbeat_withheld"] is True
-    _wait(lambda: fake.link.server_beats > beats, timeout_s=3.0)  # and back after the hold
+    op = live.as_role("operator")
+    body = {"reason": "Checked the patient after the e-stop."}
+    # nothing but the e-stop may go into the mailbox while it waits there
+    r = live.client.post("/api/v1/status/return-to-range", json=body, headers=op)
+    assert r.status_code == 409 and "e-stop" in r.json()["detail"], r.text
+    r = live.client.post("/api/v1/status/reset-fault", json=body, headers=op)
+    assert r.status_code == 409 and "not acknowledged it yet" in r.json()["detail"], r.text
+    fake.answer_commands = True  # the controller reads the ESTOP still in its mailbox
+    _wait(lambda: _status(live)["safety_state"] == "ESTOP")
+    assert fake.received == [CommandKind.ESTOP]
+    assert fake.link.server_beats == beats  # still withheld: only the reset releases it
+    r = live.client.post("/api/v1/status/reset-fault", json=body, headers=op)
+    assert r.status_code == 200 and "latch was released" in r.json()["reason"], r.text
+    assert fake.link.server_beats > beats
+    _wait(lambda: (s := _status(live))["safety_state"] == "OFF" and not s["heartbeat_withheld"])
 
 
-def test_the_status_says_when_the_controller_is_gone(live: Api, fake: FakeController) -> None:
+def test_an_estop_without_a_controller_latches_and_reaches_the_next_one(
+    live: Api, fake: FakeController, settings: Settings
+) -> None:
     fake.stop()
     c = _wait(lambda: (s := _status(live))["alive"] is False and s)
     assert c["supervised"] is False
+    _wait(lambda: not _status(live)["attached"])
     r = live.client.post("/api/v1/status/estop", headers=live.as_role("viewer"))
-    assert r.status_code == 409 and "no live controller" in r.json()["detail"]
+    assert r.status_code == 503, r.text
+    body = r.json()
+    assert not body["estop_written"] and body["heartbeat_withheld"] and body["press_recorded"]
+    assert "no controller link segment" in body["reason"]
+    assert "ESTOP written to the mailbox: no" in body["detail"]
+    rows = live.client.get(
+        "/api/v1/audit?action=controller.estop", headers=live.as_role("admin")
+    ).json()["data"]
+    assert len(rows) == 1 and rows[0]["after"]["estop_written"] is False
+    # a controller that appears later gets the latched e-stop and no heartbeat
+    second = FakeController(settings.station).start()
+    try:
+        _wait(lambda: _status(live)["safety_state"] == "ESTOP")
+        assert second.received == [CommandKind.ESTOP] and second.link.server_beats == 0
+        assert _status(live)["estop_acknowledged"] is True
+        r = live.client.post(
+            "/api/v1/status/reset-fault",
+            json={"reason": "Controller restarted; patient checked."},
+            headers=live.as_role("operator"),
+        )
+        assert r.status_code == 200, r.text
+        _wait(lambda: second.link.server_beats > 0 and _status(live)["safety_state"] == "OFF")
+    finally:
+        second.stop()
 
 
 def test_return_to_range_is_for_operators_forwarded_audited_and_a_refusal_explained(

@@ -3,10 +3,14 @@
 The e-stop is for any logged-in user, is never rate-limited and never waits on a lock of the
 server: it is an ``async`` route whose login check reads the database inline (a reader never
 waits in WAL mode or on PostgreSQL) and whose command goes out on a thread kept for e-stops
-alone, so a full request thread pool cannot delay it. Its audit row is written after the
-answer has been sent. An e-stop the controller does not acknowledge in 0.25 s answers 503, and
-the server withholds its heartbeat for a second so that an armed or running controller trips on
-its own (``HEARTBEAT_LOST``).
+alone, so a full request thread pool cannot delay it. Every press does all it can, whatever
+the controller's state (:meth:`server.station.StationMonitor.estop`): the server's e-stop
+latches and withholds the heartbeat until an operator resets, ESTOP is written into the
+station's mailbox if there is a segment (a stalled controller reads it at its first tick when
+it runs again), and the press is audited (``controller.estop``, written on a thread of its own;
+the answer waits for it at most 0.5 s). The answer lists what was done: 200 when the controller
+acknowledged the ESTOP within 0.25 s, else 503 with the same body and ``detail`` in words.
+The reset (``POST /status/reset-fault``) releases the latch first, then resets the controller.
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ import logging
 import time
 from typing import Any
 
-from fastapi import BackgroundTasks, HTTPException
+from fastapi import HTTPException
+from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
 from controller.link import CommandKind, LinkError
@@ -36,6 +41,7 @@ from server.domain import audit
 from server.schemas.status import (
     CommandResult,
     ControllerStatus,
+    DiskPublic,
     EstopPublic,
     ReasonBody,
     SafetyPublic,
@@ -45,13 +51,20 @@ from server.schemas.status import (
     TimingPublic,
 )
 from server.services import AppServices
-from server.station import StationSnapshot
+from server.station import EstopLatchedError, EstopResult, StationSnapshot
 
 __all__ = ["controller_status", "router"]
 
 logger = logging.getLogger(__name__)
 router = api_router(prefix="/status", tags=["status"], responses=responses(AUTH, UNAVAILABLE))
 _ESTOP_EXECUTOR = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="estop")
+# The e-stop's audit rows wait for the database writer: on a thread of their own, so that a
+# slow write never holds up the next press's command.
+_ESTOP_AUDIT_EXECUTOR = concurrent.futures.ThreadPoolExecutor(
+    max_workers=1, thread_name_prefix="estop-audit"
+)
+#: How long the e-stop's answer waits for its audit row, s (the row is written anyway).
+ESTOP_AUDIT_WAIT_S = 0.5
 
 
 def _snapshot(services: AppServices) -> StationSnapshot:
@@ -62,6 +75,31 @@ def _snapshot(services: AppServices) -> StationSnapshot:
 
 def _timing(t: Any) -> TimingPublic | None:
     return None if t is None else TimingPublic(**t.__dict__)
+
+
+def disk_status(services: AppServices) -> DiskPublic:
+    """Free space of the data and recordings directories (statvfs: microseconds)."""
+    from server.disk import LOW_WATER_BYTES, OutcomeReserve, free_bytes
+    from server.trial_manager import RECORDINGS_DIR
+
+    data = services.settings.data_dir
+    rec = data / RECORDINGS_DIR
+
+    def free(path: Any) -> int | None:
+        try:
+            return free_bytes(path)
+        except OSError:
+            return None
+
+    reserve = services.trials.reserve if services.trials is not None else OutcomeReserve(data)
+    return DiskPublic(
+        data_dir=str(data),
+        data_free_bytes=free(data),
+        recordings_dir=str(rec),
+        recordings_free_bytes=free(rec),
+        low_water_bytes=LOW_WATER_BYTES,
+        outcome_reserve_held=reserve.held,
+    )
 
 
 def controller_status(services: AppServices) -> ControllerStatus:
@@ -81,6 +119,8 @@ def controller_status(services: AppServices) -> ControllerStatus:
         mode=snap.mode,
         faults=list(snap.faults),
         heartbeat_withheld=snap.heartbeat_withheld,
+        estop_latched_at=snap.estop_latched_at,
+        estop_acknowledged=snap.estop_acknowledged,
         last_10s=_timing(snap.last_10s),
         since_start=_timing(snap.since_start),
         supervisor=None
@@ -99,6 +139,7 @@ async def get_status(services: ServicesDep, _: ViewerUser) -> StatusPublic:
             version=__version__,
             database=services.db.dialect,
             uptime_s=time.monotonic() - services.started_monotonic,
+            disk=disk_status(services),
         ),
     )
 
@@ -117,68 +158,89 @@ async def get_safety(services: ServicesDep, _: ViewerUser) -> SafetyPublic:
     )
 
 
-def _audit_later(
-    services: AppServices, user: User, action: str, after: dict[str, Any], reason: str | None
-) -> None:
+def _audit_estop(services: AppServices, user: User, after: dict[str, Any]) -> bool:
+    """Write the ``controller.estop`` row; True once committed."""
     try:
         with services.db.writer() as session:
             audit.append(
                 session=session,
                 key=services.audit_key,
                 user=user,
-                action=action,
+                action="controller.estop",
                 target_type="controller",
                 target_id=services.settings.station,
                 after=after,
-                reason=reason,
             )
             session.commit()
+        return True
     except Exception:
-        logger.exception("could not audit %s", action)
+        logger.exception("could not audit the e-stop %s", after)
+        return False
+
+
+def _yes(flag: bool) -> str:
+    return "yes" if flag else "no"
 
 
 @router.post(
     "/estop",
     response_model=EstopPublic,
-    responses=CONFLICT,
+    responses={
+        503: {
+            "model": EstopPublic,
+            "description": "The controller did not acknowledge the ESTOP (stalled, gone, or no "
+            "segment): the body says what was done instead",
+        }
+    },
     summary="Emergency stop (any logged-in user; never rate-limited)",
 )
-async def estop(
-    principal: CurrentPrincipalNow, services: ServicesDep, background: BackgroundTasks
-) -> EstopPublic:
+async def estop(principal: CurrentPrincipalNow, services: ServicesDep) -> Any:
     monitor = services.monitor
-    if monitor is None:
-        background.add_task(
-            _audit_later, services, principal.user, "controller.estop", {"delivered": False}, None
-        )
-        raise HTTPException(status_code=409, detail="no controller is configured on this server")
     loop = asyncio.get_running_loop()
-    result = await loop.run_in_executor(_ESTOP_EXECUTOR, monitor.estop)
-    background.add_task(
-        _audit_later,
-        services,
-        principal.user,
-        "controller.estop",
-        {
-            "delivered": result.delivered,
-            "accepted": result.accepted,
-            "reason": result.reason,
-            "heartbeat_withheld": result.heartbeat_withheld,
-        },
-        None,
+    if monitor is None:
+        result = EstopResult(
+            written=False,
+            acknowledged=False,
+            accepted=False,
+            reason="no controller is configured on this server",
+            heartbeat_withheld=False,
+        )
+    else:
+        result = await loop.run_in_executor(_ESTOP_EXECUTOR, monitor.estop)
+    after = {
+        "delivered": result.acknowledged,
+        "accepted": result.accepted,
+        "reason": result.reason,
+        "estop_written": result.written,
+        "heartbeat_withheld": result.heartbeat_withheld,
+        "controller_pid": result.controller_pid,
+        "controller_alive": result.controller_alive,
+    }
+    write = loop.run_in_executor(
+        _ESTOP_AUDIT_EXECUTOR, _audit_estop, services, principal.user, after
     )
-    if not result.delivered and not result.heartbeat_withheld:
-        raise HTTPException(status_code=409, detail=f"e-stop not delivered: {result.reason}")
-    if not result.delivered:
-        extra = (
-            "; the heartbeat is withheld so that the controller trips"
-            if result.heartbeat_withheld
-            else ""
-        )
-        raise HTTPException(
-            status_code=503, detail=f"e-stop not acknowledged: {result.reason}{extra}"
-        )
-    return EstopPublic(delivered=True, accepted=result.accepted, reason=result.reason)
+    try:
+        recorded = await asyncio.wait_for(asyncio.shield(write), ESTOP_AUDIT_WAIT_S)
+    except TimeoutError:
+        recorded = False  # the row is still written; the answer does not wait longer
+    body = EstopPublic(
+        delivered=result.acknowledged,
+        accepted=result.accepted,
+        reason=result.reason,
+        estop_written=result.written,
+        heartbeat_withheld=result.heartbeat_withheld,
+        press_recorded=recorded,
+        controller_pid=result.controller_pid,
+        controller_alive=result.controller_alive,
+    )
+    if result.acknowledged:
+        return body
+    body.detail = (
+        f"e-stop not acknowledged ({result.reason}): ESTOP written to the mailbox: "
+        f"{_yes(result.written)}; heartbeat withheld until the reset: "
+        f"{_yes(result.heartbeat_withheld)}; press recorded: {_yes(recorded)}"
+    )
+    return JSONResponse(status_code=503, content=body.model_dump(mode="json"))
 
 
 @router.post(
@@ -190,9 +252,18 @@ async def estop(
 def reset_fault(
     body: ReasonBody, services: ServicesDep, session: SessionDep, user: OperatorUser
 ) -> CommandResult:
+    """Release the server's e-stop latch if one is set (the heartbeat resumes; refused, 409,
+    while the controller is not connected or has not acknowledged the ESTOP), then reset the
+    controller's latched faults."""
+    released = False
+    if services.monitor is not None:
+        try:
+            released = services.monitor.release_estop()
+        except EstopLatchedError as exc:
+            raise HTTPException(status_code=409, detail=str(exc)) from None
     return _audited_command(
         services, session, user, CommandKind.RESET_FAULT, body.reason, "controller.reset_fault",
-        "the reset",
+        "the reset", estop_released=released,
     )  # fmt: skip
 
 
@@ -204,11 +275,15 @@ def _audited_command(
     reason: str,
     action: str,
     what: str,
+    *,
+    estop_released: bool = False,
 ) -> CommandResult:
     """Send a payload-less safety command, audit it with the state before and the answer.
 
-    409 when there is no controller, it is not connected, or it refuses (``what`` names the
-    request in the refusal); 503 when it does not answer in 0.5 s.
+    409 when there is no controller, it is not connected, it refuses (``what`` names the
+    request in the refusal), or the server's e-stop is latched; 503 when it does not answer in
+    0.5 s. ``estop_released``: the server's e-stop latch was released just before (audited,
+    and said in the answer).
     """
     snap = _snapshot(services)
     if services.monitor is None:
@@ -218,10 +293,17 @@ def _audited_command(
     before = {"state": snap.safety_state, "faults": list(snap.faults)}
     try:
         ack = services.monitor.send(kind, (), timeout_s=0.5)
+    except EstopLatchedError as exc:
+        raise HTTPException(status_code=409, detail=str(exc)) from None
     except (LinkError, TimeoutError) as exc:
         raise HTTPException(
             status_code=503, detail=f"the controller did not answer: {exc}"
         ) from None
+    after: dict[str, Any] = {"accepted": ack.accepted, "reason": ack.reason}
+    released = ""
+    if estop_released:
+        after["estop_latch_released"] = True
+        released = "; the server's e-stop latch was released (heartbeat resumed)"
     audit.append(
         session=session,
         key=services.audit_key,
@@ -230,13 +312,15 @@ def _audited_command(
         target_type="controller",
         target_id=services.settings.station,
         before=before,
-        after={"accepted": ack.accepted, "reason": ack.reason},
+        after=after,
         reason=reason,
     )
     session.commit()
     if not ack.accepted:
-        raise HTTPException(status_code=409, detail=f"the controller refused {what}: {ack.reason}")
-    return CommandResult(accepted=True, reason=ack.reason)
+        raise HTTPException(
+            status_code=409, detail=f"the controller refused {what}: {ack.reason}{released}"
+        )
+    return CommandResult(accepted=True, reason=ack.reason + released)
 
 
 @router.post(
