@@ -30,7 +30,7 @@ from server.db.models import ClinicalSession, SessionEvent, utcnow
 from server.domain import audit
 from server.domain.audit import audit_key
 from server.dryruns import DryRunCache, DryRunner
-from server.station import StationMonitor
+from server.station import StationMonitor, take_station_lock
 from server.supervisor import ControllerSupervisor
 from server.trial_manager import TrialManager, recover
 
@@ -244,8 +244,11 @@ def build_services(
         # Only the one server of a data directory runs trials, and so only it may close the
         # trials a dead predecessor left running (a CLI command beside it must not).
         services.server_lock = _take_server_lock(settings.data_dir)
+        # And one server per station: a second one would beat, command and adopt the
+        # controller of a server that is alive (server/station.py, take_station_lock).
+        station_lock = take_station_lock(settings.station, settings.data_dir)
         _recover_trials(services)
-        services.monitor = StationMonitor(settings.station)
+        services.monitor = StationMonitor(settings.station, station_lock=station_lock)
         services.trials = TrialManager(services)
     if controller_command is not None:
         services.supervisor = ControllerSupervisor(

@@ -13,7 +13,11 @@ in) and calls ``on_event("controller.died", ...)`` (the app writes it to the aud
 A controller that outlived a killed server (it runs in a session of its own, so a kill -9 of
 the server leaves it playing until its heartbeat watchdog trips) is *adopted* by the next
 server: the supervisor finds the live holder of the station's segment and watches and stops
-that process instead of starting a second controller that could not take the station.
+that process instead of starting a second controller that could not take the station. It
+adopts only while this process holds the station's server lock
+(:func:`server.station.take_station_lock`, taken when the services are built, which proves the
+previous server gone: its lock, its pid, its heartbeat); otherwise the controller belongs to
+a live server and is left alone.
 
 Restart policy:
 
@@ -42,7 +46,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from controller.link import pid_alive, station_holder_pid
-from server.station import StationMonitor
+from server.station import StationMonitor, station_lock_holder
 
 __all__ = ["AUTO_RESTART_STATES", "ControllerSupervisor", "RestartRefusedError", "SupervisorStatus"]
 
@@ -156,6 +160,16 @@ class ControllerSupervisor:
     def _spawn(self) -> None:
         holder = station_holder_pid(self._station) if self._station else None
         if holder is not None and holder != os.getpid():
+            server = station_lock_holder(self._station) if self._station else None
+            if server != os.getpid():
+                self._proc = None
+                self._blocked = (
+                    f"the controller (pid {holder}) of station {self._station!r} is not adopted: "
+                    f"this server does not hold the station (its server: pid {server}); "
+                    "allowed: one server per station"
+                )
+                logger.error("%s", self._blocked)
+                return
             self._proc = _Adopted(holder)
             self.adopted = True
             self._stopping = False

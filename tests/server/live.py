@@ -99,6 +99,15 @@ def wait_for(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
     raise TimeoutError(f"timed out after {timeout_s:g} s waiting for {what}")
 
 
+class ServerExitedError(RuntimeError):
+    """The server exited before it answered (a refusal at start-up): its code and log."""
+
+    def __init__(self, code: int, log: str) -> None:
+        super().__init__(f"the server exited with code {code}: {log[-2000:]}")
+        self.code = code
+        self.log = log
+
+
 class LiveServer:
     """``limpact serve`` in ``work`` (see the module docstring)."""
 
@@ -123,6 +132,7 @@ class LiveServer:
         (self.work / "pw").write_text(self.password + "\n")
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("LIMPACT_")}
         self.proc: subprocess.Popen[bytes] | None = None
+        self.served = False  # it answered once (a server refused at start-up never did)
         self._log: IO[bytes] | None = None
         self.client: httpx.Client | None = None
         self._server(
@@ -162,8 +172,8 @@ class LiveServer:
         self._log = open(self.work / "server.log", "ab")  # noqa: SIM115 - closed in stop/kill
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=self._log,
                                      stderr=self._log)  # fmt: skip
-        wait_for(lambda: httpx.get(f"{self.base}/health", timeout=1.0).status_code == 200,
-                 timeout_s, "the server")  # fmt: skip
+        wait_for(self._healthy, timeout_s, "the server")
+        self.served = True
         token = httpx.post(
             f"{self.base}/auth/token", data={"username": "live", "password": self.password}
         ).json()["access_token"]
@@ -173,6 +183,15 @@ class LiveServer:
         wait_for(lambda: self.status()["alive"], timeout_s, "the controller")
         self.settle()
         return self
+
+    def _healthy(self) -> bool:
+        assert self.proc is not None
+        code = self.proc.poll()
+        if code is not None:
+            self._close()
+            log = (self.work / "server.log").read_text(errors="replace")
+            raise ServerExitedError(code, log)
+        return httpx.get(f"{self.base}/health", timeout=1.0).status_code == 200
 
     def settle(self, timeout_s: float = 15.0) -> None:
         """Wait until the server's start-up work (its dry-run worker's imports) is done: its
@@ -208,7 +227,7 @@ class LiveServer:
                 self.proc.kill()
                 self.proc.wait(timeout=10)
         self._close()
-        pid = _holder(self.station)
+        pid = _holder(self.station) if self.served else None
         if pid is not None:  # a controller nobody stopped (a server killed last): stop it
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGTERM)
