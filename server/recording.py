@@ -150,6 +150,10 @@ class TrialRecorder:
         recorder writes that batch and finishes (e.g. the program has ended).
     period_s : float
         How often the ring is drained.
+    on_error : callable, optional
+        ``on_error(exc)``: called on the recorder's thread the moment a drain or a write fails
+        (a full disk: ``OSError`` ENOSPC), before the file is closed; the trial stops its
+        program there. The recorder then finishes, with ``stats.error`` saying why.
     """
 
     def __init__(
@@ -162,6 +166,7 @@ class TrialRecorder:
         stop_when: Callable[[np.ndarray, np.ndarray], bool] | None = None,
         period_s: float = 0.05,
         batch_samples: int = 500,
+        on_error: Callable[[BaseException], None] | None = None,
     ) -> None:
         names = tuple(source.channel_names)
         missing = [c for c in RECORDED_CHANNELS if c not in names]
@@ -175,6 +180,7 @@ class TrialRecorder:
         self.stats = RecordingStats()
         self._last_tick = int(start_after_tick)
         self._stop_when = stop_when
+        self._on_error = on_error
         self._period_s = float(period_s)
         self._batch_samples = int(batch_samples)
         self._pending_ticks: list[np.ndarray] = []
@@ -215,8 +221,13 @@ class TrialRecorder:
                 self._stop.wait(self._period_s)
             self.drain_once()
         except Exception as exc:  # recorded and reported, never silently lost
-            log.exception("recorder %s failed", self.trial_id)
             self.stats.error = f"{type(exc).__name__}: {exc}"
+            if self._on_error is not None:
+                try:
+                    self._on_error(exc)
+                except Exception:
+                    log.exception("recorder %s: its error callback failed", self.trial_id)
+            log.exception("recorder %s failed", self.trial_id)
         finally:
             self._finish()
 

@@ -16,8 +16,21 @@ The outcome (completed, aborted, tripped with its faults, failed) is written whe
 finishes, with the recording's sample count, lost samples, size and SHA-256; every change of
 state is audited and noted in the session's events.
 
+ Full disks (:mod:`server.disk`): a start is refused (507) when the recordings disk has not the
+room the program's recording needs (:func:`server.disk.recording_bytes_needed`) plus
+:data:`server.disk.LOW_WATER_BYTES`, or the data disk not that low-water mark; a running trial
+is stopped as soon as either falls below it (the runner's ``watch``, every 20 ms) or its
+recorder fails. Its outcome is stored at once: if the commit fails for want of space, the
+outcome reserve (a 1 MiB file kept in the data directory) is deleted and the commit retried. An
+outcome that still cannot be stored is written to ``<data dir>/pending-outcomes/<trial>.json``,
+retried every :data:`OUTCOME_RETRY_PERIOD_S` for :data:`OUTCOME_RETRY_S`, again before the
+next start (which is refused, 507, while it fails) and at shutdown; meanwhile progress and
+abort answer with the outcome the runner decided. Abort stops whatever the station still
+plays, also after the trial's runner has ended.
+
 :func:`recover` runs when the server starts: trials still ``starting``/``running`` belong to a
-server that died. Their recordings are read (a truncated stream is readable up to its last
+server that died, or whose outcome could not be stored (a pending-outcome file: the trial is
+closed with that outcome). Their recordings are read (a truncated stream is readable up to its last
 complete batch), counted and checksummed, and the trials are closed as ``interrupted`` with
 what was lost; the session's events say so.
 """
@@ -26,6 +39,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import logging
 import threading
 import time
@@ -35,16 +49,30 @@ from typing import Any, NoReturn
 
 import numpy as np
 from sqlalchemy import func, select
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
 from controller.device import DT_S, N_JOINTS
 from controller.link import Ack, CommandKind, LinkClient, LinkError
 from controller.protocol import CompiledProgram, ProtocolError, compile_protocol
 from controller.safety import SafetyLimits, SafetyState
-from server.core.errors import ConflictError, NotFoundError, UnavailableError
+from server.core.errors import (
+    ConflictError,
+    InsufficientStorageError,
+    NotFoundError,
+    UnavailableError,
+)
 from server.crud.protocols import ProtocolInvalidError, get_protocol, lock
 from server.crud.sessions import add_event, get_session, readiness
 from server.db.models import ClinicalSession, Fit, Patient, Protocol, Trial, User, utcnow
+from server.disk import (
+    LOW_WATER_BYTES,
+    OutcomeReserve,
+    disk_full_text,
+    free_bytes,
+    is_disk_full,
+    recording_bytes_needed,
+)
 from server.domain import audit
 from server.domain.protocols import check, session_limits, translate
 from server.dryruns import dry_run_for, trip_text
@@ -59,6 +87,10 @@ logger = logging.getLogger(__name__)
 
 UNFINISHED = ("starting", "running")
 RECORDINGS_DIR = "recordings"
+PENDING_DIR = "pending-outcomes"
+#: How often, and for how long, an outcome that could not be stored is tried again (s).
+OUTCOME_RETRY_PERIOD_S = 0.5
+OUTCOME_RETRY_S = 3600.0
 
 
 def trial_public(t: Trial, protocol: Protocol) -> TrialPublic:
@@ -117,6 +149,10 @@ class _Active:
     stored: bool = False  # the outcome is in the database
 
 
+def _pending_path(data_dir: Path, trial_id: str) -> Path:
+    return data_dir / PENDING_DIR / f"{trial_id}.json"
+
+
 class TrialManager:
     """The trials of one server process (see the module docstring)."""
 
@@ -125,6 +161,13 @@ class TrialManager:
         self._lock = threading.Lock()
         self._active: _Active | None = None
         self._finished = threading.Condition()
+        self.reserve = OutcomeReserve(self.data_dir)
+        self.reserve.fill()
+        # outcomes decided but not stored yet (trial id -> outcome, and why it is not stored)
+        self._pending: dict[str, dict[str, Any]] = {}
+        self._pending_cause: dict[str, str] = {}
+        self._pending_lock = threading.Lock()
+        self._retrying: threading.Thread | None = None
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -164,12 +207,27 @@ class TrialManager:
                 )
             s.commit()
 
-    def _refuse(self, *, actor: User, session_id: str, protocol_id: str, reason: str) -> NoReturn:
-        """Record a refused start and raise the matching error (409)."""
-        self._record_refusal(
-            actor=actor, session_id=session_id, protocol_id=protocol_id, reason=reason
-        )
-        raise ConflictError(reason)
+    def _refuse(
+        self,
+        *,
+        actor: User,
+        session_id: str,
+        protocol_id: str,
+        reason: str,
+        error: type[ConflictError | InsufficientStorageError] = ConflictError,
+    ) -> NoReturn:
+        """Record a refused start and raise the matching error (409, or 507 for space).
+
+        On a full data disk the refusal cannot be audited: it is logged, and still answered."""
+        try:
+            self._record_refusal(
+                actor=actor, session_id=session_id, protocol_id=protocol_id, reason=reason
+            )
+        except OperationalError as exc:
+            if not is_disk_full(exc):
+                raise
+            logger.warning("refused start not audited (the data disk is full): %s", reason)
+        raise error(reason)
 
     def _controller_view(self) -> Any:
         from server.api.routes.sessions import controller_view
@@ -193,6 +251,7 @@ class TrialManager:
 
     def _start(self, *, session_id: str, protocol_id: str, actor: User) -> Trial:
         svc = self.services
+        self._flush_pending()  # an earlier trial's outcome first (507 while it cannot be)
         # 1. what the request names exists (404s are not audited as refusals)
         with svc.db.reader() as s:
             clinical = get_session(session=s, session_id=session_id)
@@ -275,6 +334,15 @@ class TrialManager:
                     reason=problems[0].message,
                 )
                 raise ProtocolInvalidError(problems, prefix=("protocol", "body")) from None
+            no_room = self._no_room(program.n_samples)
+            if no_room:
+                self._refuse(
+                    actor=actor,
+                    session_id=session_id,
+                    protocol_id=protocol_id,
+                    reason=no_room,
+                    error=InsufficientStorageError,
+                )
             trial = self._insert(
                 session_id, protocol_id, actor, program, limits, client.info.controller_pid
             )
@@ -286,6 +354,7 @@ class TrialManager:
                 self.data_dir / trial.recording_path,
                 trial.id,
                 on_finish=functools.partial(self._finish, trial.id),
+                watch=self._disks_low,
             )
             try:
                 runner.start()
@@ -297,7 +366,52 @@ class TrialManager:
                 client.detach()
             raise
         self._active = _Active(trial.id, session_id, runner, client, program)
-        return self._mark_running(trial.id, runner, actor)
+        try:
+            return self._mark_running(trial.id, runner, actor)
+        except Exception as exc:  # the program plays, and cannot be kept: stop it
+            cause = disk_full_text("data", self.data_dir) if is_disk_full(exc) else str(exc)
+            runner.halt(f"the trial could not be stored as running ({cause})")
+            raise
+
+    # ------------------------------------------------------------------ disk space
+    def _no_room(self, n_samples: int) -> str | None:
+        """Why the disks cannot take a trial of ``n_samples`` samples (None: they can)."""
+        rec_dir = self.data_dir / RECORDINGS_DIR
+        need = recording_bytes_needed(n_samples) + LOW_WATER_BYTES
+        free = free_bytes(rec_dir)
+        if free < need:
+            return (
+                f"not enough disk space for the recording: {free} bytes free on {rec_dir}, "
+                f"{need} bytes needed ({n_samples} samples, and {LOW_WATER_BYTES} bytes kept "
+                "free); free space on that disk first"
+            )
+        free = free_bytes(self.data_dir)
+        if free < LOW_WATER_BYTES:
+            return (
+                f"not enough disk space for the clinical record: {free} bytes free on "
+                f"{self.data_dir}, {LOW_WATER_BYTES} bytes needed; free space on that disk first"
+            )
+        if not self.reserve.fill():
+            return (
+                f"the data disk cannot hold the outcome reserve: {free} bytes free on "
+                f"{self.data_dir}, {2 * self.reserve.size} bytes needed; free space there first"
+            )
+        return None
+
+    def _disks_low(self) -> str | None:
+        """The runner's watch: a disk of the trial's is (almost) full (every 20 ms)."""
+        for where, path in (
+            ("recordings", self.data_dir / RECORDINGS_DIR),
+            ("data", self.data_dir),
+        ):
+            try:
+                low = free_bytes(path) < LOW_WATER_BYTES
+            except OSError:
+                continue
+            if low:
+                text = disk_full_text(where, path)
+                return f"{text[:-1]}; a running trial keeps {LOW_WATER_BYTES} bytes free)"
+        return None
 
     def _send(self, kind: CommandKind, payload: list[float], timeout_s: float) -> Ack:
         monitor = self.services.monitor
@@ -428,52 +542,93 @@ class TrialManager:
                 if t is None or t.status != "starting":
                     break
             time.sleep(0.02)
-        rec = result.recording
+        stored = False
         try:
-            with svc.db.writer() as s:
-                t = s.get(Trial, trial_id)
-                if t is None:
-                    return
-                before = _snapshot(t)
-                t.status = result.status
-                t.reason = result.reason
-                t.faults = list(result.faults)
-                t.samples_played = result.samples_played
-                t.ended_tick = result.ended_tick
-                t.ended_at = utcnow()
-                if result.status == "tripped":
-                    ev = (
-                        self._active.program.event_at(max(result.samples_played - 1, 0))
-                        if (self._active is not None and self._active.trial_id == trial_id)
-                        else None
-                    )
-                    t.trip = {
-                        "faults": list(result.faults),
-                        "tick": result.ended_tick,
-                        "time_s": result.samples_played * DT_S,
-                        "block": ev.label if ev else None,
-                        "description": result.reason,
-                    }
-                file = self.data_dir / t.recording_path
-                if rec is not None:
-                    t.samples_recorded = rec.samples
-                    t.lost_samples = rec.lost
-                    t.recording_complete = bool(rec.complete)
-                if file.exists():
-                    t.recording_sha256 = sha256_file(file)
-                    t.recording_bytes = file.stat().st_size
-                _record_end(s, svc.audit_key, t, before, faults=list(result.faults))
-                s.commit()
+            active = self._active
+            program = active.program if active is not None and active.trial_id == trial_id else None
+            outcome = _outcome(trial_id, result, program)
+            stored = self._try_store(outcome)
+            if not stored:
+                with self._pending_lock:
+                    self._pending[trial_id] = outcome
+                self._retry_later()
         except Exception:
             logger.exception("could not store the outcome of trial %s", trial_id)
         finally:
             active = self._active
             if active is not None and active.trial_id == trial_id:
-                active.stored = True
+                active.stored = stored
                 with contextlib.suppress(Exception):
                     active.client.detach()
             with self._finished:
                 self._finished.notify_all()
+
+    def _try_store(self, outcome: dict[str, Any]) -> bool:
+        """Store ``outcome``; on a full disk give up the reserve and try once more. True when
+        it is stored; else it is kept in a pending-outcome file (if that can be written)."""
+        trial_id = outcome["trial_id"]
+        pending = _pending_path(self.data_dir, trial_id)
+        try:
+            try:
+                _store_outcome(self.services, self.data_dir, outcome)
+            except OperationalError as exc:
+                if not (is_disk_full(exc) and self.reserve.release()):
+                    raise
+                _store_outcome(self.services, self.data_dir, outcome)
+        except Exception as exc:
+            full = is_disk_full(exc)
+            cause = disk_full_text("data", self.data_dir) if full else f"{type(exc).__name__}"
+            self._pending_cause[trial_id] = cause
+            logger.error(
+                "the outcome of trial %s (%s) is not stored yet (%s): %s",
+                trial_id, outcome["status"], cause, exc,
+            )  # fmt: skip
+            try:
+                pending.parent.mkdir(exist_ok=True)
+                pending.write_text(json.dumps(outcome))
+            except OSError as err:
+                logger.error("nor could it be kept in %s: %s", pending, err)
+            return False
+        self._pending_cause.pop(trial_id, None)
+        pending.unlink(missing_ok=True)
+        return True
+
+    def _flush_pending(self) -> None:
+        """Store the outcomes waiting for space; raise (507/503) if one still cannot be."""
+        with self._pending_lock:
+            for trial_id, outcome in list(self._pending.items()):
+                if self._try_store(outcome):
+                    del self._pending[trial_id]
+                    a = self._active
+                    if a is not None and a.trial_id == trial_id:
+                        a.stored = True
+            left = dict(self._pending)
+        if not left:
+            self.reserve.fill()
+            return
+        trial_id = next(iter(left))
+        cause = self._pending_cause.get(trial_id, "the database cannot be written")
+        text = f"the outcome of trial {trial_id} is not stored yet ({cause}); free space first"
+        if "disk is full" in cause:
+            raise InsufficientStorageError(text)
+        raise UnavailableError(text)
+
+    def _retry_later(self) -> None:
+        """Try the pending outcomes again every OUTCOME_RETRY_PERIOD_S, for OUTCOME_RETRY_S."""
+        if self._retrying is not None and self._retrying.is_alive():
+            return
+
+        def retry() -> None:
+            end = time.monotonic() + OUTCOME_RETRY_S
+            while self._pending and time.monotonic() < end:
+                time.sleep(OUTCOME_RETRY_PERIOD_S)
+                with contextlib.suppress(Exception):  # the next start says why
+                    self._flush_pending()
+            with self._finished:
+                self._finished.notify_all()
+
+        self._retrying = threading.Thread(target=retry, name="outcome-retry", daemon=True)
+        self._retrying.start()
 
     # ------------------------------------------------------------------ operator
     def active_trial_id(self) -> str | None:
@@ -493,43 +648,71 @@ class TrialManager:
         # says it runs): the record would say 0 % for a trial that had played to its end.
         if a is not None and (t is None or t.status in UNFINISHED):
             p = a.runner.progress()
+            result = a.runner.result
+            status, reason = "running", "running"
+            cause = self._pending_cause.get(trial_id)
+            if result is not None and not a.stored and cause:  # its outcome waits for space
+                status = result.status
+                reason = f"{result.reason} (not stored yet: {cause})"
             return TrialProgress(
                 trial_id=trial_id,
-                status="running",
+                status=status,  # type: ignore[arg-type]
                 percent=round(p["percent"], 2),
                 samples_played=p["samples_played"],
                 n_samples=p["n_samples"],
-                time_left_s=round(p["time_left_s"], 3),
+                time_left_s=round(p["time_left_s"], 3) if result is None else 0.0,
                 current_block=p["current_block"],
                 safety_state=p["state"],
-                reason="running",
+                reason=reason,
             )
         assert t is not None
         snap = self.services.monitor.snapshot() if self.services.monitor is not None else None
         return recorded_progress(t, snap.safety_state if snap is not None else None)
 
     def abort(self, *, trial_id: str, actor: User, reason: str) -> None:
-        """Stop a running trial (the station holds the arm where it is)."""
+        """Stop a running trial (the station holds the arm where it is), or whatever the
+        station still plays after the trial's runner ended. The STOP goes out first; the
+        audit row after it (on a full data disk it is logged instead)."""
         a = self._active
-        if a is None or a.trial_id != trial_id or a.runner.result is not None:
-            raise ConflictError(f"trial {trial_id} is not running; nothing to abort")
-        with self.services.db.writer() as s:
-            audit.append(
-                session=s,
-                key=self.services.audit_key,
-                user=actor,
-                action="trial.abort",
-                target_type="trial",
-                target_id=trial_id,
-                reason=reason,
-            )
-            s.commit()
+        running = a is not None and a.trial_id == trial_id and a.runner.result is None
+        monitor = self.services.monitor
+        snap = monitor.snapshot() if monitor is not None else None
+        playing = snap is not None and snap.safety_state in ("ARMED", "RUNNING")
+        if not running and not playing:
+            text = f"trial {trial_id} is not running; nothing to abort"
+            if a is not None and a.trial_id == trial_id and a.runner.result is not None:
+                text += f" (it ended {a.runner.result.status}: {a.runner.result.reason})"
+            raise ConflictError(text)
+        why = f"aborted by {actor.username}: {reason}"
         try:
-            ack = a.runner.stop(f"aborted by {actor.username}: {reason}")
+            if running:
+                assert a is not None
+                ack = a.runner.stop(why)
+            else:  # the runner ended, the station plays on: stop it all the same
+                ack = self._send(CommandKind.STOP, [], 1.0)
         except (LinkError, TimeoutError, OSError) as exc:
             raise UnavailableError(
                 f"the stop was not acknowledged ({exc}); use the e-stop if the arm still moves"
             ) from exc
+        try:
+            with self.services.db.writer() as s:
+                audit.append(
+                    session=s,
+                    key=self.services.audit_key,
+                    user=actor,
+                    action="trial.abort",
+                    target_type="trial",
+                    target_id=trial_id,
+                    after={"accepted": ack.accepted, "station_state": snap.safety_state}
+                    if snap is not None
+                    else {"accepted": ack.accepted},
+                    reason=reason,
+                )
+                s.commit()
+        except OperationalError as exc:
+            if not is_disk_full(exc):
+                raise
+            logger.error("abort of trial %s not audited (the data disk is full)", trial_id)
         if not ack.accepted:
             raise ConflictError(f"the controller refused the stop: {ack.reason}")
 
@@ -545,13 +728,77 @@ class TrialManager:
         return True
 
     def shutdown(self, timeout_s: float = 2.0) -> None:
-        """Stop a running trial at server shutdown, and let the recorder finish."""
+        """Stop a running trial at server shutdown, let the recorder finish, and try the
+        pending outcomes once more (what is left stays in its file for the next start)."""
         a = self._active
-        if a is None or a.runner.result is not None:
-            return
+        if a is not None and a.runner.result is None:
+            with contextlib.suppress(Exception):
+                a.runner.stop("the server is shutting down")
+            a.runner.wait(timeout_s)
         with contextlib.suppress(Exception):
-            a.runner.stop("the server is shutting down")
-        a.runner.wait(timeout_s)
+            self._flush_pending()
+
+
+def _outcome(trial_id: str, result: TrialResult, program: CompiledProgram | None) -> dict[str, Any]:
+    """What the end of a trial stores (JSON-able: it may wait in a pending-outcome file)."""
+    rec = result.recording
+    trip = None
+    if result.status == "tripped":
+        ev = program.event_at(max(result.samples_played - 1, 0)) if program is not None else None
+        trip = {
+            "faults": list(result.faults),
+            "tick": result.ended_tick,
+            "time_s": result.samples_played * DT_S,
+            "block": ev.label if ev else None,
+            "description": result.reason,
+        }
+    return {
+        "trial_id": trial_id,
+        "status": result.status,
+        "reason": result.reason,
+        "faults": list(result.faults),
+        "samples_played": result.samples_played,
+        "ended_tick": result.ended_tick,
+        "ended_at": utcnow().isoformat(),
+        "trip": trip,
+        "recording": None
+        if rec is None
+        else {"samples": rec.samples, "lost": rec.lost, "complete": bool(rec.complete)},
+    }
+
+
+def _apply_outcome(t: Trial, outcome: dict[str, Any], data_dir: Path) -> None:
+    import datetime as dt
+
+    t.status = outcome["status"]
+    t.reason = outcome["reason"]
+    t.faults = list(outcome["faults"])
+    t.samples_played = outcome["samples_played"]
+    t.ended_tick = outcome["ended_tick"]
+    t.ended_at = dt.datetime.fromisoformat(outcome["ended_at"])
+    if outcome["trip"] is not None:
+        t.trip = outcome["trip"]
+    rec = outcome["recording"]
+    if rec is not None:
+        t.samples_recorded = rec["samples"]
+        t.lost_samples = rec["lost"]
+        t.recording_complete = rec["complete"]
+    file = data_dir / t.recording_path
+    if t.recording_path and file.exists():
+        t.recording_sha256 = sha256_file(file)
+        t.recording_bytes = file.stat().st_size
+
+
+def _store_outcome(services: Any, data_dir: Path, outcome: dict[str, Any]) -> None:
+    """Write a trial's outcome, its audit row and session event (one transaction)."""
+    with services.db.writer() as s:
+        t = s.get(Trial, outcome["trial_id"])
+        if t is None or t.status not in UNFINISHED:
+            return  # deleted, or closed already
+        before = _snapshot(t)
+        _apply_outcome(t, outcome, data_dir)
+        _record_end(s, services.audit_key, t, before, faults=list(outcome["faults"]))
+        s.commit()
 
 
 def _record_end(
@@ -625,8 +872,35 @@ def _lost_from_ring(client: LinkClient | None, trial: Trial, after_tick: int) ->
 
 
 def recover(services: Any, *, client: LinkClient | None = None) -> list[str]:
-    """Close the trials a dead server left unfinished; return their ids (see module doc)."""
+    """Close the trials a dead server left unfinished; return their ids (see module doc).
+
+    A trial with a pending-outcome file (its server could not store the outcome for want of
+    space) is closed with that outcome. On a full data disk the outcome reserve is given up
+    for the commit."""
     data_dir = Path(services.settings.data_dir)
+    try:
+        closed = _recover(services, client, data_dir)
+    except OperationalError as exc:
+        if not (is_disk_full(exc) and OutcomeReserve(data_dir).release()):
+            raise
+        closed = _recover(services, client, data_dir)
+    for f in (data_dir / PENDING_DIR).glob("*.json"):
+        with services.db.reader() as s:
+            t = s.get(Trial, f.stem)
+            if t is None or t.status not in UNFINISHED:
+                f.unlink(missing_ok=True)
+    return closed
+
+
+def _read_pending(data_dir: Path, trial_id: str) -> dict[str, Any] | None:
+    try:
+        got = json.loads(_pending_path(data_dir, trial_id).read_text())
+    except (OSError, ValueError):
+        return None
+    return got if isinstance(got, dict) and got.get("trial_id") == trial_id else None
+
+
+def _recover(services: Any, client: LinkClient | None, data_dir: Path) -> list[str]:
     closed: list[str] = []
     with services.db.writer() as s:
         rows = list(
@@ -641,6 +915,13 @@ def recover(services: Any, *, client: LinkClient | None = None) -> list[str]:
         )
         for t in rows:
             before = _snapshot(t)
+            outcome = _read_pending(data_dir, t.id)
+            if outcome is not None:  # decided by its server, not stored for want of space
+                _apply_outcome(t, outcome, data_dir)
+                t.reason += " (stored when the server started again)"
+                _record_end(s, services.audit_key, t, before, faults=list(outcome["faults"]))
+                closed.append(t.id)
+                continue
             file = data_dir / t.recording_path if t.recording_path else None
             recorded = 0
             gaps = 0

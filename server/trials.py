@@ -11,7 +11,13 @@ program (:mod:`controller.protocol`) and the patient's safety limits it
 3. records every sample from the start to the end of the program (:mod:`server.recording`);
 4. follows the telemetry: progress (percent, time left, current block), and the end: the
    program played to its end (``completed``), the operator stopped it (``aborted``), or the
-   safety layer tripped (``tripped``, with the fault names).
+   safety layer tripped (``tripped``, with the fault names);
+5. stops the program at once (``STOP``: the station holds the arm where it is) when the trial
+   can no longer be kept: the recorder failed (a full recordings disk), or the caller's
+   ``watch`` names a reason (the manager's: a disk of the trial's below
+   :data:`server.disk.LOW_WATER_BYTES` free). The trial ends ``failed`` with that reason. A
+   program still playing when the following ends for any other cause (the telemetry was silent
+   beyond the grace) is sent a STOP too: nothing the server no longer follows keeps playing.
 
 Commands go through the caller's ``send`` (the server's station monitor owns the mailbox, so
 that one process never has two writers on it) and the program and the telemetry through the
@@ -21,6 +27,7 @@ caller's link client.
 from __future__ import annotations
 
 import contextlib
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -34,6 +41,7 @@ from controller.device import DT_S
 from controller.link import Ack, CommandKind, LinkClient
 from controller.protocol import CompiledProgram
 from controller.safety import Fault, SafetyLimits, SafetyState
+from server.disk import disk_full_text, is_disk_full
 from server.recording import RecordingStats, TrialRecorder
 
 __all__ = [
@@ -45,8 +53,14 @@ __all__ = [
     "limits_payload",
 ]
 
+log = logging.getLogger(__name__)
+
 #: How long the controller's beat may stay stale (s) before a trial stops being followed.
 FOLLOW_GRACE_S = 2.0
+#: How often the follower looks at the controller, the recorder and the ``watch`` (s).
+FOLLOW_PERIOD_S = 0.02
+#: How long the follower waits for a stopped program to leave RUNNING before it decides (s).
+STOP_WAIT_S = 1.0
 
 Send = Callable[[CommandKind, list[float], float], Ack]
 
@@ -93,6 +107,7 @@ class TrialRunner:
         *,
         on_finish: Callable[[TrialResult], None] | None = None,
         command_timeout_s: float = 1.0,
+        watch: Callable[[], str | None] | None = None,
     ) -> None:
         self.client = client
         self.send = send
@@ -102,6 +117,7 @@ class TrialRunner:
         self.trial_id = trial_id
         self.on_finish = on_finish
         self.timeout_s = command_timeout_s
+        self.watch = watch
         names = client.channel_names
         self._i_state = names.index("safety_state")
         self._i_index = names.index("program_index")
@@ -113,6 +129,11 @@ class TrialRunner:
         self._last = np.zeros(len(names))
         self._done = threading.Event()
         self._stop_requested = ""
+        # Why the server stopped the program itself (first reason wins), and whether the
+        # controller acknowledged that STOP.
+        self._failure = ""
+        self._halt_acked = False
+        self._halt_lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self.started_tick = 0
         # The newest tick seen once START was acknowledged. The ack is written inside the tick
@@ -160,6 +181,7 @@ class TrialRunner:
                 self.trial_id,
                 start_after_tick=self.started_tick,
                 stop_when=self._program_over,
+                on_error=self._recording_failed,
             )
             self._command(CommandKind.START)
             self._start_seen_tick = self.client.controller_tick
@@ -189,12 +211,54 @@ class TrialRunner:
         state = samples[-1, self._i_state]
         return bool(int(state) != SafetyState.RUNNING and ticks[-1] > self._start_seen_tick + 1)
 
+    def _recording_failed(self, exc: BaseException) -> None:
+        """The recorder's error callback (its thread): stop the program now, say why."""
+        what = f"{type(exc).__name__}: {exc}"
+        if is_disk_full(exc):
+            where = disk_full_text("recordings", self.recording_path.parent)
+            self.halt(f"{where}: the recording could not be written ({what})")
+        else:
+            self.halt(f"the recording could not be written ({what})")
+
+    def halt(self, reason: str) -> bool:
+        """Stop the program because the trial cannot be kept (the trial ends ``failed`` with
+        ``reason``); True if the controller acknowledged the STOP. Any thread; the first
+        reason is kept, later calls only repeat an unacknowledged STOP."""
+        with self._halt_lock:
+            if not self._failure:
+                self._failure = reason
+            if self._halt_acked:
+                return True
+            try:
+                self._halt_acked = bool(self.send(CommandKind.STOP, [], self.timeout_s).accepted)
+            except Exception as exc:  # the controller may be gone: the follower says so
+                self._halt_acked = False
+                log.warning(
+                    "trial %s: the STOP after '%s' was not delivered: %s",
+                    self.trial_id,
+                    reason,
+                    exc,
+                )
+            return self._halt_acked
+
+    def _wait_not_running(self, timeout_s: float) -> None:
+        end = time.monotonic() + timeout_s
+        row = np.zeros_like(self._last)
+        while time.monotonic() < end:
+            if self.client.newest(row) is None or int(row[self._i_state]) != SafetyState.RUNNING:
+                return
+            time.sleep(0.005)
+
     def _follow(self) -> None:
         assert self.recorder is not None
         rec = self.recorder
         silent_since: float | None = None
         gave_up = False
-        while not rec.wait(0.05):
+        while not rec.wait(FOLLOW_PERIOD_S):
+            if self.watch is not None and not self._failure:
+                why = self.watch()
+                if why:
+                    self.halt(why)  # the recorder records to the end of the program
             # A silence shorter than the grace is a stall (of this VM, of the controller's
             # process, of this one), not the end: the program plays on and the recorder
             # catches up from the ring. Giving up at the first stale beat once recorded a
@@ -210,30 +274,43 @@ class TrialRunner:
                 gave_up = True
                 break
         stats = rec.stop()
+        # Nobody records the program any more: it must not play on. A STOP for a failure the
+        # follower or the recorder saw (again, if the first was not acknowledged), or for a
+        # program the recording (or the telemetry) left behind still playing.
+        played_on = self._still_running()
+        if self._failure or played_on:
+            self.halt(self._failure)
+            self._wait_not_running(STOP_WAIT_S)
         got = self.client.newest(self._last)
         last = self._last
         state = SafetyState(int(last[self._i_state])) if got else SafetyState.OFF
         faults = fault_names(int(last[self._i_faults])) if got else []
         played = self._played(stats)
         n = self.program.n_samples
+        after = (
+            f"the program was stopped after {played} of {n} samples"
+            if state is not SafetyState.RUNNING
+            else "the stop was not acknowledged: the program may still be playing (use the e-stop)"
+        )
         if not self.client.controller_alive(timeout_s=0.5):
             status, reason = "failed", "the controller stopped during the trial"
-        elif state is SafetyState.RUNNING and gave_up:
-            # After a silence longer than the grace: the program may still be playing.
-            status = "failed"
-            reason = (
-                f"the controller's telemetry was silent for more than {FOLLOW_GRACE_S:g} s "
-                "during the trial; the program may have played on unrecorded"
-            )
-        elif state is SafetyState.RUNNING:
-            status = "failed"
-            reason = (
-                "the recording ended while the program was still playing "
-                f"({stats.error or 'no recorder error'}); it may have played on unrecorded"
-            )
         elif state in (SafetyState.FAULT, SafetyState.ESTOP):
             status = "tripped"
             reason = f"the safety layer tripped ({', '.join(faults) or state.name})"
+        elif self._failure:
+            status, reason = "failed", f"{self._failure}; {after}"
+        elif played_on and gave_up:
+            status = "failed"
+            reason = (
+                f"the controller's telemetry was silent for more than {FOLLOW_GRACE_S:g} s "
+                f"during the trial; {after}"
+            )
+        elif played_on:
+            status = "failed"
+            reason = (
+                "the recording ended while the program was still playing "
+                f"({stats.error or 'no recorder error'}); {after}"
+            )
         elif played >= n:
             status, reason = "completed", "the program played to its end"
         else:
@@ -245,6 +322,11 @@ class TrialRunner:
         self._done.set()
         if self.on_finish is not None:
             self.on_finish(self.result)
+
+    def _still_running(self) -> bool:
+        row = np.zeros_like(self._last)
+        got = self.client.newest(row)
+        return got is not None and int(row[self._i_state]) == SafetyState.RUNNING
 
     def _played(self, stats: RecordingStats) -> int:
         idx = int(self._last[self._i_index])

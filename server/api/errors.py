@@ -1,5 +1,5 @@
-"""How errors become HTTP answers: 422 with the field path, 404, 409, 503; never a 500 for bad
-input.
+"""How errors become HTTP answers: 422 with the field path, 404, 409, 503, 507 (a disk full:
+the answer says so); never a 500 for bad input.
 
 Every 422 has FastAPI's shape, ``{"detail": [{"loc": [...], "msg": ..., "type": ...}]}``, with
 two additions: ``field`` (the dotted path, ``body.upper_arm_length_mm``) and, where the schema
@@ -24,11 +24,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.core.errors import (
     ConflictError,
+    InsufficientStorageError,
     InvalidError,
     NotFoundError,
     ProblemsError,
     UnavailableError,
 )
+from server.disk import is_disk_full
 
 __all__ = ["install_error_handlers", "validation_detail"]
 
@@ -183,9 +185,17 @@ def install_error_handlers(app: FastAPI) -> None:
         }
         return JSONResponse(status_code=422, content={"detail": [item]})
 
+    @app.exception_handler(InsufficientStorageError)
+    async def _no_room(_: Request, exc: InsufficientStorageError) -> JSONResponse:
+        return JSONResponse(status_code=507, content={"detail": exc.message})
+
     @app.exception_handler(OperationalError)
     async def _operational(_: Request, exc: OperationalError) -> JSONResponse:
-        logger.error("database error: %s", str(exc.orig).splitlines()[0] if exc.orig else exc)
+        cause = str(exc.orig).splitlines()[0] if exc.orig else str(exc)
+        logger.error("database error: %s", cause)
+        if is_disk_full(exc):  # the answer names the cause: nothing was stored, free space
+            detail = f"the data disk is full ({cause}): nothing was stored; free space and retry"
+            return JSONResponse(status_code=507, content={"detail": detail})
         return JSONResponse(
             status_code=503,
             content={"detail": "the database is busy or unavailable; try again"},

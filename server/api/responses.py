@@ -24,7 +24,8 @@ CONFLICT: dict[int | str, dict[str, Any]] = {
     409: _msg("The request conflicts with the current state")
 }
 UNAVAILABLE: dict[int | str, dict[str, Any]] = {
-    503: _msg("The database is busy, or the controller is not connected")
+    503: _msg("The database is busy, or the controller is not connected"),
+    507: _msg("A disk is full (the data or the recordings disk): nothing was stored"),
 }
 RATE_LIMITED: dict[int | str, dict[str, Any]] = {
     429: _msg("Too many login attempts; see Retry-After")

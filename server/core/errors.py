@@ -2,7 +2,8 @@
 
 * :class:`NotFoundError` -> 404, :class:`ConflictError` -> 409 (a state conflict: the object exists,
   is closed, a step is out of order), :class:`InvalidError` -> 422 with the field path,
-  :class:`UnavailableError` -> 503 (no controller, database busy).
+  :class:`UnavailableError` -> 503 (no controller, database busy),
+  :class:`InsufficientStorageError` -> 507 (a disk is full, or too full for what is asked).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from collections.abc import Sequence
 
 __all__ = [
     "ConflictError",
+    "InsufficientStorageError",
     "InvalidError",
     "NotFoundError",
     "ProblemsError",
@@ -37,6 +39,10 @@ class ConflictError(ServerError):
 
 class UnavailableError(ServerError):
     """A service the request needs is not there (controller, database)."""
+
+
+class InsufficientStorageError(ServerError):
+    """A disk has not the room the request needs (the message names it, free and needed)."""
 
 
 class InvalidError(ServerError):

@@ -194,8 +194,13 @@ def test_a_recording_that_breaks_mid_trial_fails_the_trial_and_says_why(
     result = runner.wait(30.0)
     try:
         assert result is not None and result.status == "failed", result
-        assert result.reason.startswith("the recording ended while the program was still playing")
+        # the recorder's error stopped the program: nothing plays on unrecorded
+        assert result.reason.startswith("the recording could not be written")
         assert "ValueError" in result.reason and "silent" not in result.reason
+        assert "the program was stopped after" in result.reason
+        assert result.samples_played < prog.n_samples
+        _, row = station.client.newest()
+        assert int(row[station.client.channel_names.index("safety_state")]) != 3  # RUNNING
     finally:
         station.send(CommandKind.STOP, [], 1.0)
 
