@@ -6,6 +6,7 @@ runs it directly.
 
     limpact serve [--data-dir DIR] [--host H] [--port N] [--backend sim|daq] [--station NAME]
                   [--no-controller] [--controller-command CMD]
+                  [--tls-cert FILE --tls-key FILE]
     limpact user add NAME --role ROLE [--password-file FILE]   (else the password from stdin)
     limpact user passwd NAME [--password-file FILE]
     limpact user list
@@ -74,6 +75,10 @@ def _build_parser() -> argparse.ArgumentParser:
         default=None,
         help="spawn command of the controller, with {station} {backend} {python} placeholders",
     )
+    p.add_argument(
+        "--tls-cert", type=Path, default=None, help="PEM certificate (chain): serve HTTPS"
+    )
+    p.add_argument("--tls-key", type=Path, default=None, help="PEM private key of --tls-cert")
 
     user = sub.add_parser("user", help="user accounts")
     usub = user.add_subparsers(dest="user_command", required=True, parser_class=_Parser)
@@ -121,7 +126,7 @@ def _settings(args: argparse.Namespace) -> object:
     overrides: dict[str, object] = {}
     if getattr(args, "data_dir", None) is not None:
         overrides["data_dir"] = args.data_dir
-    for name in ("host", "port", "backend", "station", "controller_command"):
+    for name in ("host", "port", "backend", "station", "controller_command", "tls_cert", "tls_key"):
         value = getattr(args, name, None)
         if value is not None:
             overrides[name] = value
@@ -131,7 +136,9 @@ def _settings(args: argparse.Namespace) -> object:
         return Settings(**overrides)  # type: ignore[arg-type]
     except ValidationError as exc:
         err = exc.errors()[0]
-        field = ".".join(str(x) for x in err["loc"]) or "settings"
+        if not err["loc"]:  # a rule across settings (--tls-cert without --tls-key)
+            raise ValueError(str(err["msg"]).removeprefix("Value error, ")) from None
+        field = ".".join(str(x) for x in err["loc"])
         raise ValueError(f"{field} {err.get('input')!r} is not allowed: {err['msg']}") from None
 
 
@@ -169,6 +176,9 @@ def _serve(args: argparse.Namespace) -> int:
     )
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     (settings.data_dir / "recordings").mkdir(exist_ok=True)
+    for tls_file in (settings.tls_cert, settings.tls_key):
+        if tls_file is not None and not tls_file.is_file():
+            raise ValueError(f"TLS file {str(tls_file)!r} does not exist; allowed: a PEM file")
     command = None if args.no_controller else default_controller_command(settings)
     app = create_app(settings, controller_command=command)
     services = app.state.services
@@ -198,6 +208,9 @@ def _serve(args: argparse.Namespace) -> int:
         log_level="info",
         access_log=False,
         http=CoalescingHttpToolsProtocol,
+        # HTTPS, and the session cookie Secure with it (Settings: tls_cert forces cookie_secure).
+        ssl_certfile=str(settings.tls_cert) if settings.tls_cert else None,
+        ssl_keyfile=str(settings.tls_key) if settings.tls_key else None,
     )
     return 0
 

@@ -23,6 +23,7 @@ from server.api.deps import CloseSessionsMiddleware, annotate_roles
 from server.api.errors import install_error_handlers
 from server.api.limits import BodyLimitMiddleware
 from server.api.main import API_PREFIX, api_routers
+from server.api.security_headers import SecurityHeadersMiddleware
 from server.core.config import Settings
 from server.services import AppServices, build_services, default_controller_command
 
@@ -128,4 +129,6 @@ def create_app(
     app.add_middleware(BodyLimitMiddleware)  # 413/408 before a body is parsed (limits.py)
     app.add_middleware(CloseSessionsMiddleware)
     app.add_middleware(AllowHeaderMiddleware, openapi=app.openapi)
+    # Outermost of ours: every answer gets the headers, 405s and 401s included.
+    app.add_middleware(SecurityHeadersMiddleware, frame_src=svc.settings.csp_frame_src)
     return app

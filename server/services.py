@@ -21,8 +21,9 @@ from sqlalchemy import select
 
 from controller.link import LinkClient, LinkError
 from server.core.config import Settings
-from server.core.ratelimit import LoginRateLimiter
+from server.core.ratelimit import LoginThrottle, ThrottlePolicy
 from server.core.security import Passwords, TokenKeys
+from server.crud.auth import recent_login_events
 from server.crud.protocols import seed_builtins
 from server.db.engine import Database
 from server.db.migrate import upgrade
@@ -104,7 +105,7 @@ class AppServices:
     passwords: Passwords
     keys: TokenKeys
     audit_key: bytes
-    limiter: LoginRateLimiter
+    limiter: LoginThrottle
     monitor: StationMonitor | None = None
     supervisor: ControllerSupervisor | None = None
     trials: TrialManager | None = None
@@ -128,10 +129,16 @@ class AppServices:
             ),
             keys=TokenKeys(secret.encode()),
             audit_key=audit_key(secret),
-            limiter=LoginRateLimiter(
-                attempts_per_ip=settings.login_attempts_per_ip,
-                failures_per_user=settings.login_failures_per_user,
-                window_s=settings.login_window_s,
+            limiter=LoginThrottle(
+                ThrottlePolicy(
+                    free_failures=settings.login_free_failures,
+                    delay_base_s=settings.login_delay_base_s,
+                    delay_max_s=settings.login_delay_max_s,
+                    forget_after_s=settings.login_forget_after_s,
+                    failures_per_source=settings.login_failures_per_source,
+                    failures_per_account=settings.login_failures_per_account,
+                    window_s=settings.login_window_s,
+                )
             ),
         )
 
@@ -240,6 +247,10 @@ def build_services(
     with db.writer() as session:
         if seed_builtins(session=session, key=services.audit_key):
             session.commit()
+    with db.reader() as session:  # a restart forgives no failed login (server/core/ratelimit.py)
+        services.limiter.restore(
+            recent_login_events(session=session, within_s=settings.login_forget_after_s)
+        )
     if monitor:
         # Only the one server of a data directory runs trials, and so only it may close the
         # trials a dead predecessor left running (a CLI command beside it must not).

@@ -3,7 +3,9 @@
 Authentication: a bearer token (``Authorization: Bearer ...``, from ``POST /api/v1/auth/token``)
 or the browser session cookie (``limpact_session``, from ``POST /api/v1/auth/login``). Cookie
 sessions have an idle and an absolute timeout; state-changing requests authenticated by the
-cookie must carry the session's CSRF token in ``X-CSRF-Token`` (403 otherwise). The token is
+cookie must carry the session's CSRF token in ``X-CSRF-Token`` and must not come from another
+origin (``Origin``/``Sec-Fetch-Site``, :func:`server.api.security_headers.foreign_origin`;
+403 otherwise). The token is
 looked up with a read-only session, so authentication never waits on a writer; the idle clock
 is advanced (at most once a minute per login, :meth:`AuthCache.claim_touch`) after the response,
 in the background.
@@ -29,6 +31,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from server.api.security_headers import foreign_origin
 from server.core.roles import Role
 from server.crud import auth as auth_crud
 from server.db.models import AuthSession, User, utcnow
@@ -174,12 +177,14 @@ def _admit(
     idle = services.settings.session_idle_timeout_s
     if via == "cookie" and (now - auth.last_seen_at).total_seconds() > idle:
         raise _unauthorized(f"the session was idle for more than {idle:g} s; log in again")
-    if (
-        via == "cookie"
-        and request.method in WRITE_METHODS
-        and not services.keys.csrf_ok(auth.token_hash, request.headers.get(CSRF_HEADER))
-    ):
-        raise HTTPException(status_code=403, detail=f"missing or wrong {CSRF_HEADER} header")
+    if via == "cookie" and request.method in WRITE_METHODS:
+        refused = foreign_origin(
+            request.headers, request.scope["scheme"], services.settings.allowed_origins
+        )
+        if refused is not None:
+            raise HTTPException(status_code=403, detail=refused)
+        if not services.keys.csrf_ok(auth.token_hash, request.headers.get(CSRF_HEADER)):
+            raise HTTPException(status_code=403, detail=f"missing or wrong {CSRF_HEADER} header")
     stale = (now - auth.last_seen_at) > dt.timedelta(seconds=_TOUCH_EVERY_S)
     return Principal(user=user, auth_id=auth.id, via=via, token_hash=auth.token_hash), stale
 

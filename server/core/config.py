@@ -2,8 +2,8 @@
 
 Everything the server needs to know about where it runs comes from :class:`Settings`: the data
 directory (``LIMPACT_DATA_DIR``, default ``./var``), the database (``LIMPACT_DATABASE_URL``,
-default a SQLite file in the data directory), the listening address, session timeouts and the
-login rate limit. Command-line options override the environment.
+default a SQLite file in the data directory), the listening address and TLS, session timeouts
+and the login throttle. Command-line options override the environment.
 
 There is no built-in secret. The secret that keys session tokens and the audit chain lives in
 ``<data dir>/secret_key``; :func:`load_or_create_secret` generates it on first start (32 random
@@ -59,8 +59,16 @@ class Settings(BaseSettings):
         ``{python}`` placeholders (default: ``python -m controller.cli controller ...``)
     session_idle_timeout_s, session_absolute_timeout_s : browser session timeouts, s
     token_lifetime_s : lifetime of a bearer token from ``POST /api/v1/auth/token``, s
-    cookie_secure : mark the session cookie ``Secure`` (set it behind HTTPS)
-    login_attempts_per_ip, login_failures_per_user, login_window_s : rate limit of logins
+    cookie_secure : mark the session and device cookies ``Secure`` (behind an HTTPS reverse
+        proxy; forced on by ``tls_cert``)
+    tls_cert, tls_key : PEM certificate (chain) and private key: serve HTTPS (both or neither)
+    allowed_origins : browser origins accepted besides the server's own (``scheme://host[:port]``,
+        for a reverse proxy that rewrites ``Host``; server/api/security_headers.py)
+    csp_frame_src : origins the console may frame besides its own (a viser server's page)
+    login_free_failures, login_delay_base_s, login_delay_max_s, login_forget_after_s,
+    login_failures_per_source, login_failures_per_account, login_window_s : login throttling
+        (server/core/ratelimit.py)
+    login_device_lifetime_s : lifetime of the known-client (device) cookie, s
     argon2_time_cost, argon2_memory_kib, argon2_parallelism : password hashing cost
     read_cache_rows : rows of light reads' results kept between commits (SQLite only; 0: no
         cache; server/db/read_cache.py)
@@ -79,9 +87,18 @@ class Settings(BaseSettings):
     session_absolute_timeout_s: float = Field(default=12 * 3600.0, gt=0, le=7 * 24 * 3600.0)
     token_lifetime_s: float = Field(default=8 * 3600.0, gt=0, le=30 * 24 * 3600.0)
     cookie_secure: bool = False
-    login_attempts_per_ip: int = Field(default=20, ge=1, le=10_000)
-    login_failures_per_user: int = Field(default=5, ge=1, le=10_000)
-    login_window_s: float = Field(default=300.0, gt=0, le=24 * 3600.0)
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
+    allowed_origins: list[str] = Field(default_factory=list)
+    csp_frame_src: list[str] = Field(default_factory=list)
+    login_free_failures: int = Field(default=3, ge=0, le=1000)
+    login_delay_base_s: float = Field(default=1.0, gt=0, le=3600.0)
+    login_delay_max_s: float = Field(default=900.0, gt=0, le=24 * 3600.0)
+    login_forget_after_s: float = Field(default=24 * 3600.0, gt=0, le=30 * 24 * 3600.0)
+    login_failures_per_source: int = Field(default=30, ge=1, le=100_000)
+    login_failures_per_account: int = Field(default=100, ge=1, le=100_000)
+    login_window_s: float = Field(default=900.0, gt=0, le=24 * 3600.0)
+    login_device_lifetime_s: float = Field(default=180 * 24 * 3600.0, gt=0, le=400 * 24 * 3600.0)
     argon2_time_cost: int = Field(default=3, ge=1, le=20)
     argon2_memory_kib: int = Field(default=65536, ge=8, le=4 * 1024 * 1024)
     argon2_parallelism: int = Field(default=4, ge=1, le=16)
@@ -102,6 +119,18 @@ class Settings(BaseSettings):
                 f"argon2_memory_kib {self.argon2_memory_kib} is too small; allowed >= 8 x "
                 f"argon2_parallelism = {8 * self.argon2_parallelism}"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> Settings:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            given, missing = ("cert", "key") if self.tls_cert is not None else ("key", "cert")
+            raise ValueError(
+                f"--tls-{given} (LIMPACT_TLS_{given.upper()}) is given without --tls-{missing} "
+                f"(LIMPACT_TLS_{missing.upper()}); allowed: both or neither"
+            )
+        if self.tls_cert is not None:
+            self.cookie_secure = True  # a cookie set over HTTPS is never sent back over HTTP
         return self
 
     @property

@@ -9,6 +9,10 @@
   ``HMAC-SHA256(secret, "csrf:" + token hash)``; state-changing requests authenticated by the
   cookie must send it back in the ``X-CSRF-Token`` header (a header a cross-site form cannot
   set).
+* A known-client (device) cookie, set at a successful login, vouches that this browser has
+  logged in to that account before (OWASP's device cookies): ``nonce.HMAC(secret, "device:" +
+  account + ":" + nonce)``, one per account, named from an HMAC of the account. The login
+  throttle counts such a client's failures on their own (server/core/ratelimit.py).
 """
 
 from __future__ import annotations
@@ -101,3 +105,21 @@ class TokenKeys:
         if not presented:
             return False
         return hmac.compare_digest(self.csrf_token(token_hash), presented)
+
+    def device_cookie_name(self, account: str) -> str:
+        """The name of the known-client cookie of ``account`` (the name is not shown)."""
+        digest = hmac.new(self.secret, b"device-name:" + account.encode(), hashlib.sha256)
+        return "limpact_device_" + digest.hexdigest()[:16]
+
+    def device_cookie(self, account: str, nonce: str) -> str:
+        """The known-client cookie value of ``account`` on the device ``nonce``."""
+        sig = hmac.new(self.secret, f"device:{account}:{nonce}".encode(), hashlib.sha256)
+        return f"{nonce}.{sig.hexdigest()[:32]}"
+
+    def device_nonce(self, account: str, presented: str | None) -> str | None:
+        """The device nonce of a valid known-client cookie of ``account``, else None."""
+        if not presented or len(presented) > 100 or "." not in presented:
+            return None
+        nonce = presented.split(".", 1)[0]
+        ok = hmac.compare_digest(self.device_cookie(account, nonce), presented)
+        return nonce if ok else None

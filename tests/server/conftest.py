@@ -127,7 +127,7 @@ def make_settings(data_dir: Path, db_url: str | None = None, **over: Any) -> Set
         "argon2_time_cost": 1,
         "argon2_memory_kib": 8,
         "argon2_parallelism": 1,
-        "login_attempts_per_ip": 1000,
+        "login_failures_per_source": 1000,
         "station": f"t{uuid.uuid4().hex[:12]}",
     }
     values.update(over)

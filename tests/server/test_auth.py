@@ -1,4 +1,4 @@
-"""Logins: cookie flags, CSRF, timeouts, bearer tokens, rate limit, argon2, the secret."""
+"""Logins: cookie flags, CSRF, timeouts, bearer tokens, throttling, argon2, the secret."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ import pytest
 from sqlalchemy import select, update
 
 from server.core.config import InsecureSecretError, Settings, load_or_create_secret
-from server.core.ratelimit import LoginRateLimiter
 from server.db.models import AuthSession, User
 from tests.server.conftest import PASSWORD, PATIENT, Api
 
@@ -104,14 +103,18 @@ def test_passwords_are_argon2id_and_a_change_ends_every_session(api: Api) -> Non
     assert _login(api, user.username, "a-new-password-9").status_code == 200
 
 
-def test_login_failures_are_audited_and_rate_limited(api: Api) -> None:
+def test_login_failures_are_audited_and_throttled(api: Api) -> None:
+    """Issue 13 item 7 changed this: no lock-out of the account, a growing delay for the
+    (account, address) pair once its free failures are spent (tests/server/test_login_throttle.py
+    has the rest: other addresses, known clients, the caps, a restart)."""
     user = api.user("viewer")
-    limit = api.services.settings.login_failures_per_user
-    for _ in range(limit):
+    free = api.services.settings.login_free_failures
+    for _ in range(free + 1):
         assert _login(api, user.username, "wrong-password").status_code == 401
-    r = _login(api, user.username)  # even the right password, until the window passes
+    r = _login(api, user.username)  # this pair waits now, right password or not
     assert r.status_code == 429 and int(r.headers["retry-after"]) >= 1
-    assert api.audit_actions().count("auth.login_failed") == limit
+    assert "try again in" in r.json()["detail"]
+    assert api.audit_actions().count("auth.login_failed") == free + 1
 
 
 def test_disabled_users_are_logged_out(api: Api) -> None:
@@ -132,22 +135,6 @@ def test_the_last_admin_cannot_be_demoted(api: Api) -> None:
     assert r.status_code == 409 and "last active admin" in r.json()["detail"]
     r = api.client.patch(f"/api/v1/users/{admin.id}", json={"role": None}, headers=headers)
     assert r.status_code == 422
-
-
-def test_rate_limiter_window_slides() -> None:
-    now = [0.0]
-    limiter = LoginRateLimiter(
-        attempts_per_ip=3, failures_per_user=2, window_s=10.0, clock=lambda: now[0]
-    )
-    assert limiter.check("ip", "a") == 0
-    limiter.failed("a")
-    assert limiter.check("ip", "a") == 0
-    limiter.failed("a")
-    assert limiter.check("ip", "a") == 10  # two failures of "a": wait for the first to expire
-    assert limiter.check("ip", "b") == 0  # third attempt from the address
-    assert limiter.check("ip", "c") > 0  # the address is full
-    now[0] = 10.5
-    assert limiter.check("ip", "a") == 0
 
 
 def test_the_secret_is_generated_0600_and_placeholders_are_refused(

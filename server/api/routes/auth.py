@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import datetime as dt
+import secrets
 from typing import Annotated
 
 from fastapi import Form, HTTPException, Request, Response
@@ -10,7 +12,9 @@ from sqlalchemy.orm import Session
 from server.api.deps import SESSION_COOKIE, CurrentPrincipal, CurrentUser, ServicesDep, SessionDep
 from server.api.responses import AUTH, RATE_LIMITED, UNAVAILABLE, responses
 from server.api.routing import api_router
+from server.api.security_headers import foreign_origin
 from server.core.errors import InvalidError
+from server.core.ratelimit import ThrottledError
 from server.crud import auth as auth_crud
 from server.crud import users as users_crud
 from server.db.models import User
@@ -34,21 +38,55 @@ def _client(request: Request) -> str:
     return request.client.host if request.client else "unknown"
 
 
+_DEVICE_PATH = "/api/v1/auth"  # the device cookie goes to the login routes only
+
+
+def _throttled(exc: ThrottledError) -> HTTPException:
+    where = {
+        "pair": "for this account from this address",
+        "device": "for this account from this browser",
+        "source": "from this address",
+        "account": "for this account from browsers that have not logged in to it before",
+    }[exc.limit]
+    at = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=exc.retry_after_s)
+    return HTTPException(
+        status_code=429,
+        detail=(
+            f"too many failed logins {where}; try again in {exc.retry_after_s} s "
+            f"(at {at:%H:%M:%S} UTC)"
+        ),
+        headers={"Retry-After": str(exc.retry_after_s)},
+    )
+
+
 def _check_login(
-    request: Request, services: AppServices, session: Session, username: str, password: str
+    request: Request,
+    response: Response,
+    services: AppServices,
+    session: Session,
+    username: str,
+    password: str,
 ) -> User:
-    wait = services.limiter.check(_client(request), username)
-    if wait:
-        raise HTTPException(
-            status_code=429,
-            detail=f"too many login attempts; try again in {wait:.0f} s",
-            headers={"Retry-After": f"{wait:.0f}"},
-        )
+    """The user, or 401/403/429: the origin rule, the throttle (server/core/ratelimit.py),
+    then the password. A success sets (or renews) the account's known-client cookie."""
+    refused = foreign_origin(
+        request.headers, request.scope["scheme"], services.settings.allowed_origins
+    )
+    if refused is not None:  # before counting: a foreign page cannot spend the user's attempts
+        raise HTTPException(status_code=403, detail=refused)
+    account = username.strip().lower()
+    cookie_name = services.keys.device_cookie_name(account)
+    device = services.keys.device_nonce(account, request.cookies.get(cookie_name))
+    source = _client(request)
+    try:
+        attempt = services.limiter.begin(account=account, source=source, device=device)
+    except ThrottledError as exc:
+        raise _throttled(exc) from None
     user = auth_crud.authenticate(
         session=session, passwords=services.passwords, username=username, password=password
     )
+    seen: dict[str, str] = {"client": source} | ({"device": device} if device else {})
     if user is None:
-        services.limiter.failed(username)
         audit.append(
             session=session,
             key=services.audit_key,
@@ -56,7 +94,7 @@ def _check_login(
             action="auth.login_failed",
             target_type="user",
             target_id=username[:64],
-            after={"client": _client(request)},
+            after=seen,
         )
         session.commit()
         raise HTTPException(
@@ -64,7 +102,18 @@ def _check_login(
             detail="wrong user name or password",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    services.limiter.succeeded(username)
+    services.limiter.succeeded(attempt)
+    nonce = device or secrets.token_urlsafe(16)
+    request.state.login_device = nonce  # audited with the login
+    response.set_cookie(
+        cookie_name,
+        services.keys.device_cookie(account, nonce),
+        max_age=int(services.settings.login_device_lifetime_s),
+        path=_DEVICE_PATH,
+        httponly=True,
+        samesite="strict",
+        secure=services.settings.cookie_secure,
+    )
     return user
 
 
@@ -81,7 +130,7 @@ def login(
     services: ServicesDep,
     session: SessionDep,
 ) -> LoginResponse:
-    user = _check_login(request, services, session, body.username, body.password)
+    user = _check_login(request, response, services, session, body.username, body.password)
     s = services.settings
     token, auth = auth_crud.open_auth_session(
         session=session,
@@ -97,7 +146,7 @@ def login(
         action="auth.login",
         target_type="user",
         target_id=user.id,
-        after={"via": "cookie", "client": _client(request)},
+        after={"via": "cookie", "client": _client(request), "device": request.state.login_device},
     )
     session.commit()
     response.set_cookie(
@@ -124,9 +173,13 @@ def login(
     summary="OAuth2 password flow: a bearer token for scripts",
 )
 def token(
-    form: Annotated[TokenForm, Form()], request: Request, services: ServicesDep, session: SessionDep
+    form: Annotated[TokenForm, Form()],
+    request: Request,
+    response: Response,
+    services: ServicesDep,
+    session: SessionDep,
 ) -> Token:
-    user = _check_login(request, services, session, form.username, form.password)
+    user = _check_login(request, response, services, session, form.username, form.password)
     lifetime = services.settings.token_lifetime_s
     raw, _ = auth_crud.open_auth_session(
         session=session, keys=services.keys, user=user, kind="bearer", lifetime_s=lifetime
@@ -138,7 +191,7 @@ def token(
         action="auth.login",
         target_type="user",
         target_id=user.id,
-        after={"via": "bearer", "client": _client(request)},
+        after={"via": "bearer", "client": _client(request), "device": request.state.login_device},
     )
     session.commit()
     return Token(access_token=raw, expires_in=int(lifetime))
