@@ -26,7 +26,14 @@ viewer < operator < clinician < admin.
 - **401**: refused without a login (no token or cookie, or an expired/revoked one).
 - **403**: refused, the role is too low.
 - Login and health need no login. State-changing requests made with the browser cookie also
-  need the `X-CSRF-Token` header (403 without it); bearer-token requests do not.
+  need the `X-CSRF-Token` header and must come from the server's own origin (403 with
+  `Sec-Fetch-Site: cross-site`/`same-site` or a foreign `Origin`; no `Origin` at all passes);
+  bearer-token requests need neither. The login routes refuse a foreign origin too.
+- **429** (login routes only): too many failed logins; `Retry-After` says when to try again.
+  The throttle is per (account, address) with growing delays, per known browser, and capped per
+  address and per account (docs/server.md, "Login throttling"); no account is ever locked.
+- Every answer carries the security headers (CSP, nosniff, frame-ancestors/X-Frame-Options,
+  Referrer-Policy, `Cache-Control: no-store`; docs/server.md, "Security headers").
 - Skipping a checklist step needs the clinician role; confirming one, the operator role.
 
 """
