@@ -186,11 +186,15 @@ def _yes(flag: bool) -> str:
     "/estop",
     response_model=EstopPublic,
     responses={
+        409: {
+            "model": EstopPublic,
+            "description": "No controller is configured on this server (the press is audited)",
+        },
         503: {
             "model": EstopPublic,
             "description": "The controller did not acknowledge the ESTOP (stalled, gone, or no "
             "segment): the body says what was done instead",
-        }
+        },
     },
     summary="Emergency stop (any logged-in user; never rate-limited)",
 )
@@ -240,7 +244,9 @@ async def estop(principal: CurrentPrincipalNow, services: ServicesDep) -> Any:
         f"{_yes(result.written)}; heartbeat withheld until the reset: "
         f"{_yes(result.heartbeat_withheld)}; press recorded: {_yes(recorded)}"
     )
-    return JSONResponse(status_code=503, content=body.model_dump(mode="json"))
+    # 409 without a station monitor at all (nothing could be done but the audit row)
+    code = 409 if monitor is None else 503
+    return JSONResponse(status_code=code, content=body.model_dump(mode="json"))
 
 
 @router.post(
