@@ -6,7 +6,15 @@ from typing import Any
 
 from server.schemas.common import Message
 
-__all__ = ["AUTH", "CONFLICT", "NOT_FOUND", "RATE_LIMITED", "UNAVAILABLE", "responses"]
+__all__ = [
+    "AUTH",
+    "CONFLICT",
+    "FOREIGN_ORIGIN",
+    "NOT_FOUND",
+    "RATE_LIMITED",
+    "UNAVAILABLE",
+    "responses",
+]
 
 
 def _msg(description: str) -> dict[str, Any]:
@@ -15,7 +23,9 @@ def _msg(description: str) -> dict[str, Any]:
 
 AUTH: dict[int | str, dict[str, Any]] = {
     401: _msg("Not logged in, or the session or token has expired"),
-    403: _msg("The role is too low, or a cookie request lacks the CSRF token"),
+    403: _msg(
+        "The role is too low, or a cookie request lacks the CSRF token or comes from another origin"
+    ),
 }
 NOT_FOUND: dict[int | str, dict[str, Any]] = {
     404: _msg("No such object (or not reachable this way)")
@@ -28,7 +38,10 @@ UNAVAILABLE: dict[int | str, dict[str, Any]] = {
     507: _msg("A disk is full (the data or the recordings disk): nothing was stored"),
 }
 RATE_LIMITED: dict[int | str, dict[str, Any]] = {
-    429: _msg("Too many login attempts; see Retry-After")
+    429: _msg("Too many failed logins from this client; Retry-After says when to try again")
+}
+FOREIGN_ORIGIN: dict[int | str, dict[str, Any]] = {
+    403: _msg("Refused: a browser request from another origin (Origin, Sec-Fetch-Site)")
 }
 
 

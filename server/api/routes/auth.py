@@ -10,7 +10,7 @@ from fastapi import Form, HTTPException, Request, Response
 from sqlalchemy.orm import Session
 
 from server.api.deps import SESSION_COOKIE, CurrentPrincipal, CurrentUser, ServicesDep, SessionDep
-from server.api.responses import AUTH, RATE_LIMITED, UNAVAILABLE, responses
+from server.api.responses import AUTH, FOREIGN_ORIGIN, RATE_LIMITED, UNAVAILABLE, responses
 from server.api.routing import api_router
 from server.api.security_headers import foreign_origin
 from server.core.errors import InvalidError
@@ -120,7 +120,7 @@ def _check_login(
 @router.post(
     "/login",
     response_model=LoginResponse,
-    responses=responses({401: AUTH[401]}, RATE_LIMITED, UNAVAILABLE),
+    responses=responses({401: AUTH[401]}, FOREIGN_ORIGIN, RATE_LIMITED, UNAVAILABLE),
     summary="Browser login: sets the HttpOnly session cookie and returns the CSRF token",
 )
 def login(
@@ -169,7 +169,7 @@ def login(
 @router.post(
     "/token",
     response_model=Token,
-    responses=responses({401: AUTH[401]}, RATE_LIMITED, UNAVAILABLE),
+    responses=responses({401: AUTH[401]}, FOREIGN_ORIGIN, RATE_LIMITED, UNAVAILABLE),
     summary="OAuth2 password flow: a bearer token for scripts",
 )
 def token(
