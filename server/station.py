@@ -91,6 +91,7 @@ __all__ = [
     "StationSnapshot",
     "TimingWindow",
     "fault_names",
+    "release_station_lock",
     "station_lock_holder",
     "station_lock_path",
     "take_station_lock",
@@ -209,15 +210,26 @@ def station_lock_holder(station: str) -> int | None:
         os.close(fd)
 
 
+def release_station_lock(station: str, fd: int) -> None:
+    """Give up the station (the descriptor of :func:`take_station_lock`): the file is removed
+    while still locked, so that no server is left holding a file that no longer has the name."""
+    with contextlib.suppress(OSError):
+        if os.stat(station_lock_path(station)).st_ino == os.fstat(fd).st_ino:
+            os.unlink(station_lock_path(station))
+    with contextlib.suppress(OSError):
+        os.close(fd)
+
+
 def take_station_lock(
     station: str, data_dir: Path, *, exit_wait_s: float = 2.0, beat_watch_s: float = 0.3
 ) -> int:
     """Make this process the one server of ``station``; return the descriptor that holds it.
 
-    The lock is an exclusive ``flock`` on :func:`station_lock_path`, held for the process's
-    lifetime (the kernel drops it when the process dies, a kill -9 included), with the holder
-    written in it (pid and its start time, host, data directory, since when). A controller left
-    on the station may then be adopted only because its previous server is provably gone:
+    The lock is an exclusive ``flock`` on :func:`station_lock_path`, held until
+    :func:`release_station_lock` (which removes the file while it still holds it) or the
+    process's death (the kernel drops it, a kill -9 included, and the file stays with the
+    holder's record: pid and its start time, host, data directory, since when). A controller
+    left on the station may then be adopted only because its previous server is provably gone:
 
     1. its lock is free (else: refused, naming the holder);
     2. its pid no longer runs (the same pid with the same start time; a server that released
@@ -231,16 +243,24 @@ def take_station_lock(
         One of these does not hold; the message says who holds the station.
     """
     path = station_lock_path(station)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
-    try:
+    for _ in range(5):
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = _describe(_holder_record(fd))
+            os.close(fd)
             raise StationLockError(
                 f"station {station!r} is served by another server ({holder}); allowed: one "
                 "server per station: stop that server first, or use another --station"
             ) from None
+        with contextlib.suppress(FileNotFoundError):
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                break
+        os.close(fd)  # removed by the server that released it meanwhile: open it again
+    else:
+        raise StationLockError(f"{path} kept changing while this server tried to lock it")
+    try:
         previous = _holder_record(fd)
         end = time.monotonic() + exit_wait_s
         while _same_process_runs(previous):
@@ -520,8 +540,7 @@ class StationMonitor:
                 old.detach()
         self._retired.clear()
         if self._station_lock is not None:
-            with contextlib.suppress(OSError):
-                os.close(self._station_lock)
+            release_station_lock(self.station, self._station_lock)
             self._station_lock = None
 
     def snapshot(self) -> StationSnapshot:
@@ -554,9 +573,18 @@ class StationMonitor:
                 f"station {self.station!r}: another command kept the mailbox for {timeout_s:g} s"
             )
         try:
-            with self._estop_lock:
-                self._refuse_while_latched(kind, client)
-                seq = client.post_command(kind, payload, timeout_s)
+            while True:
+                # The latch is checked and the command written under the e-stop's lock, so a
+                # press cannot fall between them; the write waits only briefly for a client of
+                # another process, so that a press never waits long for this lock.
+                with self._estop_lock:
+                    self._refuse_while_latched(kind, client)
+                    try:
+                        seq = client.post_command(kind, payload, _ESTOP_WRITE_WAIT_S)
+                        break
+                    except TimeoutError:
+                        if time.monotonic() >= deadline:
+                            raise
             while True:
                 ack = client.ack_of(seq)
                 if ack is not None:
