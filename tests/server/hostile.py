@@ -1,0 +1,245 @@
+"""Hostile HTTP clients over real sockets, for the tests and benchmarks of a live server.
+
+:func:`raw_request` sends one request on a socket of its own, and reads the answer as soon as
+one comes, even before the body is sent (so a refusal by the headers alone shows). The
+:class:`HostileClients` run together, each in a thread, until stopped: large bodies (11, 3.5
+and 1.15 MB, logged in and not), bodies of 70 000 keys (0.9 MB), nested 950 and 100 000 levels deep,
+NaN and lone surrogates, a chunked body that never ends, slow senders (a byte every 0.2 s of
+the headers or of the body), and hundreds of connections left open. Every answer's status is
+counted; :class:`AgeSampler` samples the server's heartbeat age from the shared memory.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import select
+import socket
+import statistics
+import threading
+import time
+from collections.abc import Iterable
+
+__all__ = ["AgeSampler", "HostileClients", "many_keys", "nested", "raw_request"]
+
+
+_NAN_PROTOCOL = b'{"name": "x", "blocks": [{"kind": "rest", "duration_s": NaN}]}'
+
+
+def many_keys(n: int) -> bytes:
+    """A JSON object of ``n`` distinct keys (90 000 keys: 1.15 MB, 70 000: 0.9 MB)."""
+    return json.dumps({f"k{i}": 0 for i in range(n)}).encode()
+
+
+def nested(depth: int) -> bytes:
+    return b"[" * depth + b"]" * depth
+
+
+def _head(method: str, path: str, headers: dict[str, str]) -> bytes:
+    lines = [f"{method} {path} HTTP/1.1", "Host: 127.0.0.1"]
+    lines += [f"{k}: {v}" for k, v in headers.items()]
+    return ("\r\n".join(lines) + "\r\n\r\n").encode()
+
+
+def _status(sock: socket.socket, timeout_s: float) -> int:
+    """The status code of the answer on ``sock`` (0 if none came within ``timeout_s``)."""
+    sock.settimeout(timeout_s)
+    data = b""
+    with contextlib.suppress(OSError):
+        while b"\r\n" not in data:
+            chunk = sock.recv(4096)
+            if not chunk:
+                break
+            data += chunk
+    try:
+        return int(data.split(b" ", 2)[1])
+    except (IndexError, ValueError):
+        return 0
+
+
+def raw_request(
+    port: int,
+    path: str,
+    body: bytes,
+    *,
+    token: str | None = None,
+    content_type: str = "application/json",
+    early_s: float = 0.3,
+    timeout_s: float = 30.0,
+) -> tuple[int, float, bool]:
+    """POST ``body`` to ``path`` on a new connection: the status (0: none, or the connection
+    was reset before one came), the seconds to it, and whether it came before the body was
+    sent (the server waited ``early_s`` for nothing more than the headers)."""
+    headers = {"Content-Type": content_type, "Content-Length": str(len(body))}
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    t0 = time.perf_counter()
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as sock:
+        sock.sendall(_head("POST", path, headers))
+        early = bool(select.select([sock], [], [], early_s)[0])
+        if not early:
+            with contextlib.suppress(OSError):  # the server may answer and close mid-body
+                sock.sendall(body)
+        status = _status(sock, timeout_s)
+    return status, time.perf_counter() - t0, early
+
+
+class AgeSampler(threading.Thread):
+    """The age of the server's heartbeat (shared memory), every 2 ms, until stopped."""
+
+    def __init__(self, client: object) -> None:
+        super().__init__(daemon=True)
+        self.client = client
+        self.ages_s: list[float] = []
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        while not self._halt.wait(0.002):
+            age = self.client.server_heartbeat_age_s()  # type: ignore[attr-defined]
+            if age != float("inf"):
+                self.ages_s.append(age)
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join(2.0)
+
+    def summary_ms(self) -> tuple[float, float, float]:
+        """(median, 99th percentile, maximum) of the ages, ms."""
+        ages = sorted(self.ages_s)
+        if not ages:
+            return (float("nan"),) * 3
+        p99 = ages[min(len(ages) - 1, int(0.99 * len(ages)))]
+        return 1e3 * statistics.median(ages), 1e3 * p99, 1e3 * ages[-1]
+
+
+class HostileClients:
+    """The hostile clients of the module docstring against ``port`` (``token``: a valid bearer
+    token, for the logged-in cases). ``statuses`` counts the answers by case and status."""
+
+    def __init__(
+        self, port: int, token: str, *, connections: int = 300, pause_s: float = 0.02
+    ) -> None:
+        self.port = port
+        self.pause_s = pause_s
+        self.token = token
+        self.connections = connections
+        self.statuses: collections.Counter[tuple[str, int]] = collections.Counter()
+        self.times_s: dict[str, list[float]] = collections.defaultdict(list)
+        self._halt = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        keys = many_keys(90_000)
+        self.cases: list[tuple[str, str, bytes, bool]] = [
+            # (name, path, body, logged in)
+            ("11MB anonymous", "/api/v1/patients", b"[" + b"0," * 5_500_000 + b"0]", False),
+            ("3.4MB anonymous", "/api/v1/patients", many_keys(260_000), False),
+            ("1.15MB keys anonymous", "/api/v1/patients", keys, False),
+            ("1.15MB keys", "/api/v1/patients", keys, True),
+            ("0.9MB keys", "/api/v1/protocols", many_keys(70_000), True),
+            ("0.9MB empty arrays", "/api/v1/protocols", b"[" + b"[]," * 300_000 + b"[]]", True),
+            ("nested 950", "/api/v1/protocols", nested(950), True),
+            ("nested 100k", "/api/v1/protocols", nested(100_000), True),
+            ("NaN", "/api/v1/protocols", _NAN_PROTOCOL, True),
+            ("surrogate", "/api/v1/patients", b'{"code": "\\ud800"}', True),
+            ("login keys", "/api/v1/auth/login", many_keys(70_000), False),
+        ]
+
+    # ---- the clients ---------------------------------------------------------------------
+    def _count(self, case: str, status: int, elapsed_s: float) -> None:
+        with self._lock:
+            self.statuses[(case, status)] += 1
+            self.times_s[case].append(elapsed_s)
+
+    def _bodies(self) -> None:
+        while not self._halt.is_set():
+            for name, path, body, logged_in in self.cases:
+                if self._halt.is_set():
+                    return
+                try:
+                    status, elapsed, _ = raw_request(
+                        self.port, path, body, token=self.token if logged_in else None
+                    )
+                except OSError:
+                    status, elapsed = 0, 0.0
+                self._count(name, status, elapsed)
+                # Paced (50 requests/s per client): the point is what the server does with a
+                # body, not a flood of connections on a 2-core VM shared with the server.
+                self._halt.wait(self.pause_s)
+
+    def _chunked(self) -> None:
+        """A chunked body of 64 kB chunks that would never end."""
+        chunk = b"%x\r\n%s\r\n" % (65536, b" " * 65536)
+        headers = {"Authorization": f"Bearer {self.token}", "Content-Type": "application/json",
+                   "Transfer-Encoding": "chunked"}  # fmt: skip
+        while not self._halt.is_set():
+            t0 = time.perf_counter()
+            with socket.create_connection(("127.0.0.1", self.port), timeout=10) as sock:
+                sock.sendall(_head("POST", "/api/v1/protocols", headers))
+                with contextlib.suppress(OSError):
+                    for _ in range(1000):  # 64 MB at most
+                        if select.select([sock], [], [], 0)[0]:
+                            break
+                        sock.sendall(chunk)
+                self._count("chunked endless", _status(sock, 10.0), time.perf_counter() - t0)
+            self._halt.wait(self.pause_s)
+
+    def _slow(self, body: bool) -> None:
+        """One request sent a byte every 0.2 s: its headers, or (``body``) its body."""
+        payload = json.dumps({"name": "slow"}).encode() * 20
+        headers = {"Authorization": f"Bearer {self.token}", "Content-Type": "application/json",
+                   "Content-Length": str(len(payload))}  # fmt: skip
+        head = _head("POST", "/api/v1/protocols", headers)
+        data = head + payload if body else head
+        while not self._halt.is_set():
+            with (
+                contextlib.suppress(OSError),
+                socket.create_connection(("127.0.0.1", self.port), timeout=10) as sock,
+            ):
+                if body:
+                    sock.sendall(head)
+                    data = payload
+                for i in range(len(data)):
+                    if self._halt.wait(0.2):
+                        return
+                    sock.sendall(data[i : i + 1])
+                self._count("slow body" if body else "slow headers", _status(sock, 10), 0)
+
+    def _idle(self) -> None:
+        """Hundreds of connections opened and left open (half of them mid-headers)."""
+        socks = []
+        try:
+            for i in range(self.connections):
+                if self._halt.is_set():
+                    break
+                with contextlib.suppress(OSError):
+                    s = socket.create_connection(("127.0.0.1", self.port), timeout=5)
+                    if i % 2:
+                        s.sendall(b"POST /api/v1/protocols HTTP/1.1\r\nHost: x\r\n")
+                    socks.append(s)
+            self._count("idle connections", len(socks), 0)
+            self._halt.wait()
+        finally:
+            for s in socks:
+                s.close()
+
+    # ---- lifetime ------------------------------------------------------------------------
+    def start(self) -> HostileClients:
+        targets: Iterable[tuple[object, tuple[object, ...]]] = [
+            (self._idle, ()), (self._bodies, ()), (self._bodies, ()), (self._chunked, ()),
+            (self._slow, (False,)), (self._slow, (True,)),
+        ]  # fmt: skip
+        for target, args in targets:
+            t = threading.Thread(target=target, args=args, daemon=True)  # type: ignore[arg-type]
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def stop(self) -> None:
+        self._halt.set()
+        for t in self._threads:
+            t.join(40.0)
+
+    def server_errors(self) -> list[tuple[str, int]]:
+        """The cases answered 5xx (case, status)."""
+        return [key for key in self.statuses if key[1] >= 500]
