@@ -41,6 +41,7 @@ import contextlib
 import functools
 import json
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -400,10 +401,12 @@ class TrialManager:
 
     def _disks_low(self) -> str | None:
         """The runner's watch: a disk of the trial's is (almost) full (every 20 ms)."""
-        for where, path in (
-            ("recordings", self.data_dir / RECORDINGS_DIR),
-            ("data", self.data_dir),
-        ):
+        rec_dir = self.data_dir / RECORDINGS_DIR
+        disks = [("data", self.data_dir)]
+        with contextlib.suppress(OSError):
+            if os.stat(rec_dir).st_dev != os.stat(self.data_dir).st_dev:
+                disks.insert(0, ("recordings", rec_dir))  # a disk of its own
+        for where, path in disks:
             try:
                 low = free_bytes(path) < LOW_WATER_BYTES
             except OSError:

@@ -18,11 +18,9 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import errno
 import json
 import os
 import shutil
-import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -32,8 +30,8 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-from controller.link import Ack, AckStatus, CommandKind, LinkClient
-from controller.safety import SafetyLimits, SafetyState
+from controller.link import Ack, AckStatus, CommandKind
+from controller.safety import SafetyLimits
 from server.core.config import Settings
 from server.db.models import AuditEntry, Patient, Trial
 from server.disk import LOW_WATER_BYTES, OutcomeReserve, recording_bytes_needed
@@ -44,6 +42,7 @@ from server.services import default_controller_command
 from server.trial_manager import PENDING_DIR, recover
 from server.trials import TrialRunner
 from tests.server.conftest import PATIENT, Api, make_settings
+from tests.server.faults import fill, stopped_after, tmpfs
 from tests.server.test_protocols_api import PRBS
 from tests.server.test_trials import Station, torque_program
 from tests.server.test_trials_api import _protocol, _ready_session, _wait
@@ -51,59 +50,6 @@ from tests.server.test_trials_api import _protocol, _ready_session, _wait
 #: How soon after the disk is full the program must have stopped, s (the issue's target is
 #: 0.1 s, measured by benchmarks/bench_faults.py; a loaded test machine gets a margin).
 STOP_WITHIN_S = 0.5
-
-
-@contextlib.contextmanager
-def tmpfs(path: Path, size: str) -> Iterator[Path]:
-    """A real tmpfs of ``size`` mounted on ``path`` (root only), unmounted afterwards."""
-    path.mkdir(parents=True, exist_ok=True)
-    subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", f"size={size},mode=0700", "tmpfs", str(path)],
-        check=True,
-        capture_output=True,
-    )
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], check=False, capture_output=True)
-
-
-def fill(directory: Path) -> tuple[Path, float]:
-    """Write a file into ``directory`` until its disk is full; (the file, the wall time)."""
-    path = directory / "filler"
-    chunk = b"\0" * (64 * 1024)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
-    try:
-        while True:
-            try:
-                os.write(fd, chunk)
-            except OSError as exc:
-                if exc.errno != errno.ENOSPC:
-                    raise
-                if len(chunk) == 1:
-                    return path, time.time()
-                chunk = chunk[: len(chunk) // 2]
-    finally:
-        os.close(fd)
-
-
-def stopped_after(station: str, full_at: float, timeout_s: float = 3.0) -> float:
-    """Seconds from ``full_at`` (wall time) to the controller's first sample not RUNNING."""
-    client = LinkClient.attach(station)
-    try:
-        names = client.channel_names
-        i_state, i_utc = names.index("safety_state"), names.index("utc_s")
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            _, rows, _ = client.read_since(-1)
-            late = rows[rows[:, i_utc] >= full_at - 0.002]
-            idle = late[late[:, i_state] != int(SafetyState.RUNNING)]
-            if idle.size:
-                return float(idle[0, i_utc] - full_at)
-            time.sleep(0.02)
-        raise AssertionError(f"the program still plays {timeout_s:g} s after the disk filled")
-    finally:
-        client.detach()
 
 
 def _long(name: str, periods: int) -> dict[str, Any]:
@@ -209,8 +155,9 @@ def test_a_full_recordings_disk_stops_the_program_and_fails_the_trial(
         assert r.status_code == 201, r.text
         tid = r.json()["id"]
         _wait_playing(live, tid, 15.0)
+        playing = time.time()
         filler, full_at = fill(recordings_tmpfs)
-        took = stopped_after(settings.station, full_at)
+        took = stopped_after(settings.station, full_at, playing_at=playing)
         assert took < STOP_WITHIN_S, f"stopped {took * 1e3:.0f} ms after the disk filled"
         t = _finish(live, tid, timeout_s=10.0)
         assert t["status"] == "failed", t
@@ -269,12 +216,13 @@ def test_a_recorder_that_hits_a_full_disk_stops_the_program_at_once(
         runner._recording_failed = timed  # type: ignore[method-assign]
         runner.start()
         time.sleep(0.6)
+        playing = time.time()
         fill(disk)
         result = runner.wait(10.0)
         assert result is not None and result.status == "failed", result
         assert "recordings disk is full" in result.reason and "No space left" in result.reason
         assert failed_at, "the recorder's error callback was not called"
-        took = stopped_after(station.name, failed_at[0])
+        took = stopped_after(station.name, failed_at[0], playing_at=playing)
         assert took < STOP_WITHIN_S, f"stopped {took * 1e3:.0f} ms after the recorder's ENOSPC"
         assert 0 < result.samples_played < prog.n_samples
         rec = read_recording(disk / "t.arrows")
@@ -347,8 +295,9 @@ def test_a_full_data_disk_stops_the_program_and_stores_the_outcome(data_tmpfs: S
         tid = _start(live, s["id"], _protocol(live, _long("prbs 8 s", 8))["id"]).json()["id"]
         _wait_playing(live, tid, 10.0)
         before = _patients(live)
+        playing = time.time()
         filler, full_at = fill(data_tmpfs.data_dir)
-        took = stopped_after(data_tmpfs.station, full_at)
+        took = stopped_after(data_tmpfs.station, full_at, playing_at=playing)
         assert took < STOP_WITHIN_S, f"stopped {took * 1e3:.0f} ms after the disk filled"
         t = _finish(live, tid, timeout_s=10.0)
         assert t["status"] == "failed" and "disk is full" in t["reason"], t
@@ -392,8 +341,9 @@ def test_an_outcome_the_full_disk_cannot_take_is_stored_once_space_is_freed(
         p = _protocol(live, _long("prbs 8 s", 8))
         tid = _start(live, s["id"], p["id"]).json()["id"]
         _wait_playing(live, tid, 10.0)
+        playing = time.time()
         filler, full_at = fill(data_tmpfs.data_dir)
-        assert stopped_after(data_tmpfs.station, full_at) < STOP_WITHIN_S
+        assert stopped_after(data_tmpfs.station, full_at, playing_at=playing) < STOP_WITHIN_S
 
         def ended() -> dict[str, Any] | None:
             got = live.client.get(f"/api/v1/trials/{tid}/progress", headers=v).json()

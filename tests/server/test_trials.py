@@ -199,8 +199,9 @@ def test_a_recording_that_breaks_mid_trial_fails_the_trial_and_says_why(
         assert "ValueError" in result.reason and "silent" not in result.reason
         assert "the program was stopped after" in result.reason
         assert result.samples_played < prog.n_samples
-        _, row = station.client.newest()
-        assert int(row[station.client.channel_names.index("safety_state")]) != 3  # RUNNING
+        got = station.client.newest()
+        assert got is not None
+        assert int(got[1][station.client.channel_names.index("safety_state")]) != 3  # RUNNING
     finally:
         station.send(CommandKind.STOP, [], 1.0)
 
