@@ -627,15 +627,15 @@ class StationMonitor:
         with self._estop_lock:
             if self._estop is None:
                 self._estop = _EstopLatch(now, dt.datetime.now(dt.UTC))
-            else:
+            else:  # pressed again: ESTOP goes out again, and is acknowledged again
                 self._estop.presses += 1
+                self._estop.client, self._estop.seq, self._estop.ack = None, 0, None
             latch = self._estop
         snap = self._snapshot
         logger.warning(
             "e-stop pressed on station %r: heartbeat withheld until the reset", self.station
         )
         deadline = now + timeout_s
-        client = self._client
         while True:
             client = self._client
             with self._estop_lock:
