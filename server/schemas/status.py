@@ -115,8 +115,8 @@ class SafetyPublic(BaseModel):
 
 
 class EstopPublic(BaseModel):
-    """What an e-stop press did (200: the controller acknowledged it; 503: it did not, and
-    ``detail`` says what was done instead)."""
+    """What an e-stop press did (200: the controller acknowledged it; 202: latched, not yet
+    acknowledged, and ``detail`` says what was done)."""
 
     model_config = ConfigDict(
         json_schema_extra={
@@ -152,7 +152,7 @@ class EstopPublic(BaseModel):
     controller_pid: int | None = None
     #: Whether the controller's beat was fresh at the press.
     controller_alive: bool = False
-    #: With 503: what was done, in words.
+    #: With 202 (or 409): what was done, in words.
     detail: str | None = None
 
 

@@ -87,7 +87,7 @@ def test_an_estop_during_a_controller_stall_stops_it_the_moment_it_runs_again(
         finally:
             t_cont_utc = time.time()
             os.kill(pid, signal.SIGCONT)
-        assert r.status_code == 503, r.text
+        assert r.status_code == 202, r.text
         assert body["estop_written"] is True, body
         assert body["heartbeat_withheld"] is True and body["press_recorded"] is True, body
         assert body["delivered"] is False and body["controller_alive"] is False, body

@@ -126,7 +126,7 @@ def test_an_unacknowledged_estop_withholds_the_heartbeat_until_the_reset(
 ) -> None:
     fake.answer_commands = False
     r = live.client.post("/api/v1/status/estop", headers=live.as_role("viewer"))
-    assert r.status_code == 503, r.text
+    assert r.status_code == 202, r.text
     body = r.json()
     assert body["estop_written"] and body["heartbeat_withheld"] and body["press_recorded"]
     assert not body["delivered"] and "heartbeat withheld until the reset: yes" in body["detail"]
@@ -160,7 +160,7 @@ def test_an_estop_without_a_controller_latches_and_reaches_the_next_one(
     assert c["supervised"] is False
     _wait(lambda: not _status(live)["attached"])
     r = live.client.post("/api/v1/status/estop", headers=live.as_role("viewer"))
-    assert r.status_code == 503, r.text
+    assert r.status_code == 202, r.text
     body = r.json()
     assert not body["estop_written"] and body["heartbeat_withheld"] and body["press_recorded"]
     assert "no controller link segment" in body["reason"]

@@ -9,7 +9,8 @@ latches and withholds the heartbeat until an operator resets, ESTOP is written i
 station's mailbox if there is a segment (a stalled controller reads it at its first tick when
 it runs again), and the press is audited (``controller.estop``, written on a thread of its own;
 the answer waits for it at most 0.5 s). The answer lists what was done: 200 when the controller
-acknowledged the ESTOP within 0.25 s, else 503 with the same body and ``detail`` in words.
+acknowledged the ESTOP within 0.25 s, else 202 (latched, the stop under way: the controller
+stalled, gone or not there yet) with the same body and ``detail`` in words.
 The reset (``POST /status/reset-fault``) releases the latch first, then resets the controller.
 """
 
@@ -190,10 +191,10 @@ def _yes(flag: bool) -> str:
             "model": EstopPublic,
             "description": "No controller is configured on this server (the press is audited)",
         },
-        503: {
+        202: {
             "model": EstopPublic,
-            "description": "The controller did not acknowledge the ESTOP (stalled, gone, or no "
-            "segment): the body says what was done instead",
+            "description": "The e-stop is latched but the controller did not acknowledge the "
+            "ESTOP (stalled, gone, or no segment): the body says what was done",
         },
     },
     summary="Emergency stop (any logged-in user; never rate-limited)",
@@ -244,8 +245,9 @@ async def estop(principal: CurrentPrincipalNow, services: ServicesDep) -> Any:
         f"{_yes(result.written)}; heartbeat withheld until the reset: "
         f"{_yes(result.heartbeat_withheld)}; press recorded: {_yes(recorded)}"
     )
-    # 409 without a station monitor at all (nothing could be done but the audit row)
-    code = 409 if monitor is None else 503
+    # 202: latched and under way (ESTOP in the mailbox, or sent when a controller appears; the
+    # heartbeat withheld). 409 without a station monitor at all: only the audit row was done.
+    code = 409 if monitor is None else 202
     return JSONResponse(status_code=code, content=body.model_dump(mode="json"))
 
 
