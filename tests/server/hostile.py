@@ -7,6 +7,11 @@ and 1.15 MB, logged in and not), bodies of 70 000 keys (0.9 MB), nested 950 and 
 NaN and lone surrogates, a chunked body that never ends, slow senders (a byte every 0.2 s of
 the headers or of the body), and hundreds of connections left open. Every answer's status is
 counted; :class:`AgeSampler` samples the server's heartbeat age from the shared memory.
+
+``cpus``: the CPUs the clients run on. A remote client takes no CPU from the server; on one
+machine the tests put them on the controller's CPU (``controller_cpu``: the server keeps off
+it, the controller's SCHED_FIFO thread pre-empts them), so that what is measured is what the
+server does with the requests, not the clients' own CPU taken from the server's core.
 """
 
 from __future__ import annotations
@@ -14,17 +19,23 @@ from __future__ import annotations
 import collections
 import contextlib
 import json
+import os
 import select
 import socket
 import statistics
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
-__all__ = ["AgeSampler", "HostileClients", "many_keys", "nested", "raw_request"]
+__all__ = ["AgeSampler", "HostileClients", "controller_cpu", "many_keys", "nested", "raw_request"]
 
 
 _NAN_PROTOCOL = b'{"name": "x", "blocks": [{"kind": "rest", "duration_s": NaN}]}'
+
+
+def controller_cpu() -> set[int]:
+    """The CPU the controller pins itself to (the last allowed one, controller/rt.py)."""
+    return {max(os.sched_getaffinity(0))}
 
 
 def many_keys(n: int) -> bytes:
@@ -118,9 +129,16 @@ class HostileClients:
     token, for the logged-in cases). ``statuses`` counts the answers by case and status."""
 
     def __init__(
-        self, port: int, token: str, *, connections: int = 300, pause_s: float = 0.02
+        self,
+        port: int,
+        token: str,
+        *,
+        connections: int = 300,
+        pause_s: float = 0.02,
+        cpus: set[int] | None = None,
     ) -> None:
         self.port = port
+        self.cpus = cpus
         self.pause_s = pause_s
         self.token = token
         self.connections = connections
@@ -224,13 +242,18 @@ class HostileClients:
                 s.close()
 
     # ---- lifetime ------------------------------------------------------------------------
+    def _run(self, target: Callable[..., None], *args: object) -> None:
+        if self.cpus:
+            os.sched_setaffinity(0, self.cpus)  # this thread only (Linux)
+        target(*args)
+
     def start(self) -> HostileClients:
-        targets: Iterable[tuple[object, tuple[object, ...]]] = [
+        targets: Iterable[tuple[Callable[..., None], tuple[object, ...]]] = [
             (self._idle, ()), (self._bodies, ()), (self._bodies, ()), (self._chunked, ()),
             (self._slow, (False,)), (self._slow, (True,)),
         ]  # fmt: skip
         for target, args in targets:
-            t = threading.Thread(target=target, args=args, daemon=True)  # type: ignore[arg-type]
+            t = threading.Thread(target=self._run, args=(target, *args), daemon=True)
             t.start()
             self._threads.append(t)
         return self

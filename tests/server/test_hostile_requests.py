@@ -17,7 +17,13 @@ import httpx
 import pytest
 
 from controller.link import LinkClient
-from tests.server.hostile import AgeSampler, HostileClients, many_keys, raw_request
+from tests.server.hostile import (
+    AgeSampler,
+    HostileClients,
+    controller_cpu,
+    many_keys,
+    raw_request,
+)
 from tests.server.live import LiveServer, prbs_protocol, wait_for
 
 #: The controller's watchdog trips at 100 ms; the issue asks for under 50 ms. The server beats
@@ -92,7 +98,7 @@ def test_a_trial_runs_untripped_through_hostile_clients(live: LiveServer) -> Non
     proto = live.post("/protocols", json=prbs_protocol("hostile", 12.0))
     link = LinkClient.attach(live.station)
     ages = AgeSampler(link)
-    clients = HostileClients(live.port, _token(live))
+    clients = HostileClients(live.port, _token(live), cpus=controller_cpu())
     try:
         ages.start()
         trial = _start_trial(live, sid, proto["id"])
