@@ -39,10 +39,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
+import random
+import signal
+import sqlite3
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -77,6 +82,8 @@ class Bench:
     server: LiveServer
     session_id: str
     trial_id: str
+    #: Yes/no checks a case makes of its own fault (each must hold for the target).
+    checks: dict[str, bool] = field(default_factory=dict)
 
 
 Prepare = Callable[[Path], contextlib.AbstractContextManager[Any]]
@@ -135,6 +142,68 @@ def data_disk_full(bench: Bench) -> Fault:
     return _fill_disk(bench.server.data)
 
 
+#: The controller's stall of the e-stop case, s (uniform; the issue's 0.3-1.5 s).
+STALL_S = (0.3, 1.5)
+
+
+def _estop_rows(srv: LiveServer) -> int:
+    """``controller.estop`` rows in the server's audit trail (its SQLite file)."""
+    with contextlib.closing(sqlite3.connect(srv.data / "limpact.db")) as db:
+        return int(
+            db.execute(
+                "SELECT count(*) FROM audit_log WHERE action = 'controller.estop'"
+            ).fetchone()[0]
+        )
+
+
+def _reset_after_estop(srv: LiveServer) -> None:
+    """The operator's reset after the e-stop: it releases the server's latch and the
+    controller's; if the shoulder sank out of range while unpowered, the return to range."""
+    r = srv.api().post("/status/reset-fault", json={"reason": "benchmark: patient checked"})
+    if r.status_code == 409 and "return_to_range" in r.text:
+        srv.return_to_range()
+    wait_for(lambda: srv.status()["safety_state"] in ("IDLE", "OFF"), 10.0, "the reset")
+
+
+@case("estop-during-stall")
+def estop_during_stall(bench: Bench) -> Fault:
+    """The controller process is stopped (SIGSTOP) for 0.3-1.5 s, and the e-stop is pressed
+    during the stall. The fault is detectable when the controller runs again (SIGCONT): from
+    then its program must stop within the target. The press must say it wrote ESTOP and
+    withholds the heartbeat, and be in the audit trail."""
+    srv = bench.server
+    rng = random.Random(bench.trial_id)
+    stall_s = rng.uniform(*STALL_S)
+    press_s = rng.uniform(0.05, 0.6 * stall_s)
+    pid = srv.status()["pid"]
+    rows = _estop_rows(srv)
+    answer: dict[str, Any] = {}
+
+    def press() -> None:
+        with contextlib.suppress(Exception):
+            r = srv.api().post("/status/estop", timeout=10.0)
+            answer.update(r.json(), status=r.status_code)
+
+    presser = threading.Thread(target=press, daemon=True)
+    os.kill(pid, signal.SIGSTOP)
+    t_stop = time.monotonic()
+    try:
+        time.sleep(press_s)
+        presser.start()
+        time.sleep(max(0.0, t_stop + stall_s - time.monotonic()))
+    finally:
+        at = time.time()
+        os.kill(pid, signal.SIGCONT)
+    presser.join(timeout=10.0)
+    bench.checks["press answered"] = answer.get("status") in (200, 202)
+    bench.checks["ESTOP written"] = bool(answer.get("estop_written"))
+    bench.checks["heartbeat withheld"] = bool(answer.get("heartbeat_withheld"))
+    bench.checks["press recorded"] = bool(answer.get("press_recorded")) and (
+        _estop_rows(srv) == rows + 1
+    )
+    return Fault(at, lambda: _reset_after_estop(srv))
+
+
 # ---------------------------------------------------------------------- running a case
 @dataclass
 class TrialFigures:
@@ -148,6 +217,7 @@ class TrialFigures:
     write_status: int | None = None
     samples_recorded: int | None = None  # in this trial's recording
     note: str = ""
+    checks: dict[str, bool] = field(default_factory=dict)  # the case's own (Bench.checks)
 
 
 @dataclass
@@ -174,6 +244,7 @@ class CaseReport:
             "outcome_recorded": sum(t.outcome is not None for t in self.trials),
             "intact": sum(t.intact for t in self.trials),
             "answered": sum(t.answered for t in self.trials),
+            "checks_held": sum(all(t.checks.values()) for t in self.trials),
             "audit_ok": self.audit_ok,
             "ended_before_the_fault": len(self.ended_early),
         }
@@ -190,6 +261,7 @@ class CaseReport:
             and s["outcome_recorded"] == n
             and s["intact"] == n
             and s["answered"] == n
+            and s["checks_held"] == n
             and self.audit_ok
         )
 
@@ -262,6 +334,7 @@ def _one_trial(srv: LiveServer, c: Case, sid: str, pid: str, n: int) -> TrialFig
                 srv.api().post("/status/estop")
     finally:
         fault.undo()
+        fig.checks = dict(bench.checks)
     after = _rows(srv, sid)
     changed = [k for k, v in before.items() if after.get(k) != v]
     for k, v in before.items():
