@@ -95,6 +95,10 @@ def test_estop_by_any_user_latches_and_blocks_the_session_until_reset(
         )
     )
     assert safety["latched_fault"] and safety["faults"] == ["ESTOP"]
+    # pressed again while latched: ESTOP goes out again and is acknowledged again
+    r = live.client.post("/api/v1/status/estop", headers=live.as_role("viewer"))
+    assert r.status_code == 200 and r.json()["reason"] == "e-stop latched", r.text
+    assert fake.received.count(CommandKind.ESTOP) == 2
     ready = live.client.get(f"/api/v1/sessions/{s['id']}/readiness", headers=op).json()
     assert not ready["ready"] and ready["blocking"] == ["controller fault latched"]
     assert "controller.estop" in live.audit_actions()
