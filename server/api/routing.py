@@ -204,7 +204,7 @@ class WorkerThreadRoute(APIRoute):
             if has_body and not form and _is_json(headers.get("content-type")):
                 # FastAPI's body reading then takes the parsed document as it is (Request.json
                 # keeps it in ``_json``) instead of parsing the body again with json.loads.
-                request._json = parse_json_body(await request.body())  # type: ignore[attr-defined]
+                request._json = parse_json_body(await request.body())
             return await handler(request)
 
         return body_route

@@ -12,6 +12,11 @@ counted; :class:`AgeSampler` samples the server's heartbeat age from the shared 
 machine the tests put them on the controller's CPU (``controller_cpu``: the server keeps off
 it, the controller's SCHED_FIFO thread pre-empts them), so that what is measured is what the
 server does with the requests, not the clients' own CPU taken from the server's core.
+
+:func:`malformed_bodies` makes, from the OpenAPI document, every operation's example body
+with one value at a time made NaN, Infinity, 1e999, a lone surrogate or an array nested 500
+and 950 levels deep; each must get a 422 naming the field (test_schemathesis.py in-process,
+``python -m tests.server.hostile BASE TOKEN`` in schemathesis_live.sh against a live server).
 """
 
 from __future__ import annotations
@@ -20,14 +25,28 @@ import collections
 import contextlib
 import json
 import os
+import re
 import select
 import socket
 import statistics
+import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
 
-__all__ = ["AgeSampler", "HostileClients", "controller_cpu", "many_keys", "nested", "raw_request"]
+__all__ = [
+    "AgeSampler",
+    "HostileClients",
+    "check_malformed",
+    "controller_cpu",
+    "main",
+    "malformed_bodies",
+    "many_keys",
+    "nested",
+    "raw_request",
+]
 
 
 _NAN_PROTOCOL = b'{"name": "x", "blocks": [{"kind": "rest", "duration_s": NaN}]}'
@@ -266,3 +285,117 @@ class HostileClients:
     def server_errors(self) -> list[tuple[str, int]]:
         """The cases answered 5xx (case, status)."""
         return [key for key in self.statuses if key[1] >= 500]
+
+
+# ---- malformed bodies for every operation of the OpenAPI document (issue 13, item 6) --------
+
+#: Number literals Python's parser takes and JSON does not, and text that is not characters.
+BAD_NUMBERS = ("NaN", "Infinity", "-Infinity", "1e999", "-1e999")
+BAD_TEXTS = ('"\\ud800"', '"a\\udfff"', '"\\ud83d"', b'"\xed\xa0\x80"')  # the last as raw UTF-8
+DEPTHS = (500, 950)
+_MARK = "\u2603hostile\u2603"
+
+
+def _example(doc: dict[str, Any], schema: dict[str, Any]) -> Any:
+    ref = schema.get("$ref")
+    if ref:
+        schema = doc["components"]["schemas"][ref.rsplit("/", 1)[1]]
+    examples = schema.get("examples") or [{}]
+    return examples[0]
+
+
+def _leaf_paths(value: Any, path: tuple[str | int, ...] = ()) -> Iterator[tuple[str | int, ...]]:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _leaf_paths(v, (*path, k))
+    elif isinstance(value, list) and value:
+        yield from _leaf_paths(value[0], (*path, 0))
+    elif path:
+        yield path
+
+
+def _with(value: Any, path: tuple[str | int, ...], new: Any) -> Any:
+    """``value`` with the value at ``path`` (a key that may be new) replaced by ``new``."""
+    if not path:
+        return new
+    copy: Any = dict(value) if isinstance(value, dict) else list(value)
+    copy[path[0]] = new if len(path) == 1 else _with(copy[path[0]], path[1:], new)
+    return copy
+
+
+def malformed_bodies(
+    doc: dict[str, Any], known: dict[str, str]
+) -> Iterator[tuple[str, str, bytes, str | None]]:
+    """``(method, path, body, field)`` for every operation with a JSON body: its example with
+    one value at a time (and a key added) replaced by NaN, Infinity, 1e999, a lone surrogate
+    or an array nested 500 and 950 levels deep. ``field``: the dotted path the 422 must name
+    (None for the nesting, refused wherever the schema first finds it wrong). Path parameters
+    are taken from ``known`` (else a random UUID)."""
+    for route, operations in doc["paths"].items():
+        for method, op in operations.items():
+            content = (op.get("requestBody") or {}).get("content", {})
+            if "application/json" not in content:
+                continue
+            path = route
+            for name in re.findall(r"{(\w+)}", route):
+                path = path.replace("{" + name + "}", known.get(name, str(uuid.uuid4())))
+            example = _example(doc, content["application/json"]["schema"])
+            if not isinstance(example, dict):
+                continue
+            leaves = [*_leaf_paths(example), ("zz_hostile",)]
+            for leaf in leaves:
+                body = json.dumps(_with(example, leaf, _MARK))
+                field = ".".join(map(str, ("body", *leaf)))
+                for raw in (*BAD_NUMBERS, *BAD_TEXTS):
+                    yield method.upper(), path, _mark(body, raw), field
+                for depth in DEPTHS:
+                    yield method.upper(), path, _mark(body, "[" * depth + "]" * depth), None
+
+
+def _mark(body: str, raw: str | bytes) -> bytes:
+    """``body`` (JSON text) with the marked value replaced by ``raw`` (bytes: as they are)."""
+    raw_bytes = raw if isinstance(raw, bytes) else raw.encode()
+    return raw_bytes.join(part.encode() for part in body.split(json.dumps(_MARK)))
+
+
+def check_malformed(answer: int, detail: Any, field: str | None) -> str | None:
+    """What is wrong with the answer to a malformed body (None: a 422 at ``field``)."""
+    if answer != 422:
+        return f"answered {answer}"
+    fields = [item.get("field") for item in detail] if isinstance(detail, list) else []
+    if not fields or None in fields:
+        return f"422 without a field path: {detail!r:.300}"
+    if field is not None and field not in fields:
+        return f"422 at {fields} instead of {field}"
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tests.server.hostile BASE TOKEN``: every malformed body against the server
+    at BASE (``http://127.0.0.1:8000``), as an admin's bearer TOKEN; exit 1 on any answer other
+    than a 422 with the field path (tests/server/schemathesis_live.sh)."""
+    import httpx
+
+    base, token = (argv if argv is not None else sys.argv[1:])[:2]
+    headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
+    with httpx.Client(base_url=base, headers=headers, timeout=30) as client:
+        doc = client.get("/openapi.json").json()
+        codes: collections.Counter[int] = collections.Counter()
+        failures = []
+        for method, path, body, field in malformed_bodies(doc, {"step_key": "low_pressure"}):
+            r = client.request(method, path, content=body)
+            codes[r.status_code] += 1
+            detail = r.json().get("detail") if r.status_code == 422 else None
+            problem = check_malformed(r.status_code, detail, field)
+            if problem is not None:
+                failures.append(f"{method} {path} {body[:80]!r}: {problem}")
+    print(
+        f"malformed bodies: {sum(codes.values())} requests, answers {dict(sorted(codes.items()))}"
+    )
+    for line in failures[:50]:
+        print("  " + line)
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

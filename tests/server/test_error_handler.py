@@ -60,7 +60,7 @@ _loc = st.lists(st.one_of(st.integers(), _text), min_size=1, max_size=6)
 )
 def test_any_rejected_input_makes_a_small_encodable_422(errors: list[dict[str, Any]]) -> None:
     detail = validation_detail(errors)
-    body = JSONResponse(status_code=422, content={"detail": detail}).body  # raised before
+    body = bytes(JSONResponse(status_code=422, content={"detail": detail}).body)  # raised before
     assert json.loads(body)["detail"][0]["field"] == ".".join(map(str, detail[0]["loc"]))
     assert len(detail) <= 101
     assert len(body) < 40_000 * len(detail)
@@ -69,7 +69,7 @@ def test_any_rejected_input_makes_a_small_encodable_422(errors: list[dict[str, A
 def test_an_input_nested_950_levels_is_echoed_shallow() -> None:
     detail = validation_detail([{"loc": ("body", "x"), "msg": "m", "type": "t",
                                  "input": _nested(950)}])  # fmt: skip
-    body = JSONResponse(content={"detail": detail}).body
+    body = bytes(JSONResponse(content={"detail": detail}).body)
     assert body.count(b"[") + body.count(b"{") < 20
 
 

@@ -8,6 +8,7 @@ database. CI also runs the schemathesis command line against a live server
 
 from __future__ import annotations
 
+import collections
 import os
 from collections.abc import Iterator
 from typing import Any
@@ -22,6 +23,7 @@ from schemathesis.specs.openapi.checks import positive_data_acceptance
 from server.core.config import Settings
 from server.main import create_app
 from tests.server.conftest import FIT, PATIENT, Api
+from tests.server.hostile import check_malformed, malformed_bodies
 
 MAX_EXAMPLES = int(os.environ.get("LIMPACT_SCHEMATHESIS_EXAMPLES", "20"))
 #: A value can pass the schema and still not fit the device or the patient (an arm too short
@@ -105,3 +107,23 @@ def test_the_api_never_errs_and_keeps_to_its_schema(api_schema: Any) -> None:
     assert len(statuses) == len(operations)
     ok = [label for label, codes in statuses.items() if any(200 <= c < 300 for c in codes)]
     assert len(ok) >= 25, statuses
+
+
+def test_malformed_bodies_get_a_422_at_their_field(api_schema: Any) -> None:
+    """Issue 13, item 6: every operation's example body with one value at a time made NaN,
+    Infinity, 1e999, a lone surrogate or an array nested 500/950 levels (what schemathesis,
+    generating valid JSON, never sends): a 422 naming the field, never a 500."""
+    state = api_schema.app.state
+    client = TestClient(api_schema.app)
+    headers = {**state.new_headers(), "Content-Type": "application/json"}
+    codes: collections.Counter[int] = collections.Counter()
+    failures = []
+    for method, path, body, field in malformed_bodies(api_schema.app.openapi(), state.known_ids):
+        r = client.request(method, path, content=body, headers=headers)
+        codes[r.status_code] += 1
+        detail = r.json().get("detail") if r.status_code == 422 else None
+        problem = check_malformed(r.status_code, detail, field)
+        if problem is not None:
+            failures.append(f"{method} {path} {body[:60]!r}: {problem}")
+    assert sum(codes.values()) > 500, codes
+    assert not failures, "\n".join(failures[:40])
