@@ -10,6 +10,8 @@ heartbeat fresh throughout.
 
 from __future__ import annotations
 
+import asyncio
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -126,3 +128,34 @@ def test_a_trial_runs_untripped_through_hostile_clients(live: LiveServer) -> Non
     refused = {case for case, status in clients.statuses if 400 <= status < 500}
     assert {"11MB anonymous", "1.15MB keys anonymous", "nested 950", "NaN"} <= refused, summary
     assert clients.statuses[("11MB anonymous", 413)] >= 1, summary
+
+
+def test_a_body_slower_than_the_timeout_gets_408() -> None:
+    """A sender that stops mid-body: 408 once the body timeout has passed (30 s in the app;
+    0.2 s here, on the middleware alone)."""
+    from starlette.requests import Request
+
+    from server.api.limits import BodyLimitMiddleware
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        await Request(scope, receive).body()
+        raise AssertionError("the body cannot have arrived")
+
+    async def receive() -> dict[str, Any]:
+        await asyncio.sleep(0.05)
+        if sent.count("chunk") < 2:
+            sent.append("chunk")
+            return {"type": "http.request", "body": b"{", "more_body": True}
+        await asyncio.sleep(60)  # the sender stalls
+        raise AssertionError("not reached")
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    sent: list[Any] = []
+    scope = {"type": "http", "method": "POST", "headers": [], "path": "/"}
+    t0 = time.monotonic()
+    asyncio.run(BodyLimitMiddleware(app, body_timeout_s=0.2)(scope, receive, send))  # type: ignore[arg-type]
+    assert time.monotonic() - t0 < 5.0
+    start = next(m for m in sent if isinstance(m, dict) and m["type"] == "http.response.start")
+    assert start["status"] == 408 and (b"connection", b"close") in start["headers"]
