@@ -376,9 +376,7 @@ class EstopLatchedError(LinkError):
 class _EstopLatch:
     """The server's e-stop from the press to the reset (guarded by the monitor's lock)."""
 
-    pressed_monotonic: float
     pressed_utc: dt.datetime
-    presses: int = 1
     client: LinkClient | None = None  # the segment ESTOP was written into
     seq: int = 0
     ack: Ack | None = None
@@ -626,9 +624,8 @@ class StationMonitor:
         now = time.monotonic()
         with self._estop_lock:
             if self._estop is None:
-                self._estop = _EstopLatch(now, dt.datetime.now(dt.UTC))
+                self._estop = _EstopLatch(dt.datetime.now(dt.UTC))
             else:  # pressed again: ESTOP goes out again, and is acknowledged again
-                self._estop.presses += 1
                 self._estop.client, self._estop.seq, self._estop.ack = None, 0, None
             latch = self._estop
         snap = self._snapshot
