@@ -6,7 +6,10 @@
 # `schemathesis run` over the whole OpenAPI document. Fails on any server error or schema
 # violation. The check "schema-valid data is accepted" is left out: a value can pass the schema
 # and still not fit the device (a 422 that names the field and why, by design). Logout is left
-# out too: it would revoke the token the rest of the run uses.
+# out too: it would revoke the token the rest of the run uses. Before it, the bodies that
+# schemathesis, generating valid JSON, never sends (issue 13, item 6): every operation's
+# example with one value at a time made NaN, Infinity, 1e999, a lone surrogate or an array
+# nested 500/950 levels, each of which must get a 422 naming the field (tests/server/hostile.py).
 # Bounded: SCHEMATHESIS_MAX_EXAMPLES (default 10) per operation and --max-time 300 s.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -38,6 +41,7 @@ r.raise_for_status()
 print(r.json()["access_token"])
 EOF
 )"
+$PY -m tests.server.hostile "$BASE" "$TOKEN"  # first: schemathesis may disable the account
 .venv/bin/schemathesis run "$BASE/openapi.json" \
     --header "Authorization: Bearer $TOKEN" \
     --checks all --exclude-checks positive_data_acceptance \
