@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from controller.link import Ack, AckStatus, CommandKind
@@ -36,16 +35,14 @@ from server.core.config import Settings
 from server.db.models import AuditEntry, Patient, Trial
 from server.disk import LOW_WATER_BYTES, OutcomeReserve, recording_bytes_needed
 from server.domain import audit
-from server.main import create_app
 from server.recording import read_recording
-from server.services import default_controller_command
 from server.trial_manager import PENDING_DIR, recover
 from server.trials import TrialRunner
 from tests.server.conftest import PATIENT, Api, make_settings
 from tests.server.faults import fill, stopped_after, tmpfs
 from tests.server.test_protocols_api import PRBS
 from tests.server.test_trials import Station, torque_program
-from tests.server.test_trials_api import _protocol, _ready_session, _wait
+from tests.server.test_trials_api import _protocol, _ready_session, _wait, live_stack
 
 #: How soon after the disk is full the program must have stopped, s (the issue's target is
 #: 0.1 s, measured by benchmarks/bench_faults.py; a loaded test machine gets a margin).
@@ -59,36 +56,16 @@ def _long(name: str, periods: int) -> dict[str, Any]:
     return body
 
 
-def _app(settings: Settings) -> Any:
-    cmd = [
-        *default_controller_command(settings),
-        "--sim-overrun-streak",
-        "1000",
-        "--sim-heartbeat-timeout",
-        "1.0",
-    ]
-    return create_app(settings, migrate=False, controller_command=cmd)
-
-
 #: Headers by role, made before any disk fills (a token is a database write).
 HEADERS: dict[str, dict[str, str]] = {}
 
 
 @contextlib.contextmanager
 def _live(settings: Settings) -> Iterator[Api]:
-    app = _app(settings)
-    with TestClient(app) as client:
-        api = Api(client=client, services=app.state.services)
+    with live_stack(settings) as api:
         HEADERS.clear()
         HEADERS.update({role: api.as_role(role) for role in ("viewer", "operator", "clinician")})
-        v = HEADERS["viewer"]
-        _wait(
-            lambda: client.get("/api/v1/status", headers=v).json()["controller"]["alive"],
-            what="the controller",
-        )
-        assert api.services.dry_runner.warm().result(timeout=60)
         yield api
-    app.state.services.db.close()
 
 
 def _status(api: Api) -> dict[str, Any]:

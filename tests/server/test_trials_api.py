@@ -3,6 +3,7 @@ a full trial recorded and checksummed, abort, a safety trip, export, and crash r
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import io
@@ -56,8 +57,10 @@ def _wait_past(live: Api, tid: str, percent: float) -> None:
     _wait(past, what=f"{percent:g} % of the trial")
 
 
-@pytest.fixture
-def live(settings: Settings) -> Iterator[Api]:
+@contextlib.contextmanager
+def live_stack(settings: Settings) -> Iterator[Api]:
+    """The app with its supervised controller child, the controller alive, the dry-run worker
+    warm (the ``live`` fixture; other modules' own settings)."""
     # real-time as `limpact serve` runs it; the VM steals ~20 ms from a core now and then, and
     # these tests are about the trial flow, not the loop's timing (the sim waits for a stall)
     # (and the server's heartbeat comes from a thread of this pytest process)
@@ -81,6 +84,12 @@ def live(settings: Settings) -> Iterator[Api]:
         assert api.services.dry_runner.warm().result(timeout=60)
         yield api
     app.state.services.db.close()
+
+
+@pytest.fixture
+def live(settings: Settings) -> Iterator[Api]:
+    with live_stack(settings) as api:
+        yield api
 
 
 def _ready_session(api: Api) -> dict[str, Any]:
