@@ -159,9 +159,19 @@ def _look_up(services: AppServices, token: str, key: str) -> tuple[AuthSession, 
 
 
 def _admit(
-    request: Request, services: AppServices, found: tuple[AuthSession, User] | None, via: str
+    request: Request,
+    services: AppServices,
+    found: tuple[AuthSession, User] | None,
+    via: str,
+    *,
+    check_origin: bool = True,
 ) -> tuple[Principal, bool]:
-    """The caller and whether its idle clock should be advanced; 401/403 if not admitted."""
+    """The caller and whether its idle clock should be advanced; 401/403 if not admitted.
+
+    ``check_origin=False`` (the e-stop only) skips the Origin / Sec-Fetch-Site rule but not the
+    CSRF token: a page of another site cannot press it without the token, and a press must not
+    be refused because a reverse proxy rewrote ``Host`` for a browser that sends no
+    ``Sec-Fetch-Site``."""
     if found is None:
         raise _unauthorized("the token is not valid; log in again")
     auth, user = found
@@ -178,8 +188,12 @@ def _admit(
     if via == "cookie" and (now - auth.last_seen_at).total_seconds() > idle:
         raise _unauthorized(f"the session was idle for more than {idle:g} s; log in again")
     if via == "cookie" and request.method in WRITE_METHODS:
-        refused = foreign_origin(
-            request.headers, request.scope["scheme"], services.settings.allowed_origins
+        refused = (
+            foreign_origin(
+                request.headers, request.scope["scheme"], services.settings.allowed_origins
+            )
+            if check_origin
+            else None
         )
         if refused is not None:
             raise HTTPException(status_code=403, detail=refused)
@@ -205,8 +219,10 @@ def _principal(
     services: AppServices,
     found: tuple[AuthSession, User] | None,
     via: str,
+    *,
+    check_origin: bool = True,
 ) -> Principal:
-    principal, stale = _admit(request, services, found, via)
+    principal, stale = _admit(request, services, found, via, check_origin=check_origin)
     if stale and services.auth_cache.claim_touch(principal.auth_id, _TOUCH_EVERY_S):
         background.add_task(_touch, services, principal.auth_id)
     return principal
@@ -230,12 +246,13 @@ async def get_principal_now(
     request: Request, background: BackgroundTasks, bearer: Bearer
 ) -> Principal:
     """As :func:`get_principal`, but never on a worker thread, even to read the database: for
-    the e-stop, which must not queue behind other requests."""
+    the e-stop, which must not queue behind other requests, nor be refused by the origin rule
+    (its CSRF token is still checked; see :func:`_admit`)."""
     services, token, via, key = _presented(request, bearer)
     found = services.auth_cache.get(key)
     if found is None:
         found = _look_up(services, token, key)
-    return _principal(request, background, services, found, via)
+    return _principal(request, background, services, found, via, check_origin=False)
 
 
 async def authenticate_before_body(request: Request, role: Role | None, *, now: bool) -> None:
@@ -243,14 +260,14 @@ async def authenticate_before_body(request: Request, role: Role | None, *, now: 
     login), before its body is read (server/api/routing.py): a body is parsed on the event
     loop, holding the interpreter lock, and a client without a valid login must not get that
     far. The route's own login dependency then finds the login in the auth cache. ``now``: as
-    :func:`get_principal_now`, never wait for a worker thread."""
+    :func:`get_principal_now`, never wait for a worker thread, and no origin rule."""
     services, token, via, key = _presented(request, await _bearer(request))
     found = services.auth_cache.get(key)
     if found is None:
         found = _look_up(services, token, key) if now else await run_in_threadpool(
             _look_up, services, token, key
         )
-    principal, _ = _admit(request, services, found, via)
+    principal, _ = _admit(request, services, found, via, check_origin=not now)
     if role is not None and Role.parse(principal.user.role) < role:
         raise HTTPException(status_code=403, detail=f"this needs the {role.label} role or higher")
 

@@ -174,6 +174,23 @@ def test_cookie_requests_from_another_origin_are_refused(api: Api) -> None:
     assert r.status_code == 200
 
 
+def test_the_estop_is_never_refused_for_its_origin_but_still_needs_the_csrf_token(
+    api: Api,
+) -> None:
+    """A press from the console behind a proxy that rewrote Host (the browser sends an Origin
+    that is not the Host's, and no Sec-Fetch-Site) must reach the controller; a page of another
+    site still cannot press without the token."""
+    foreign = {"Origin": "https://proxy.clinic.example"}
+    assert _new_patient(api, {**_cookie_login(api), **foreign}).status_code == 403
+    csrf = _cookie_login(api, "viewer")
+    for headers in ({**csrf, **foreign}, {**csrf, "Sec-Fetch-Site": "cross-site"}):
+        r = api.client.post("/api/v1/status/estop", headers=headers)
+        assert r.status_code not in (401, 403), (headers, r.text)
+        assert "cross-origin" not in r.text
+    r = api.client.post("/api/v1/status/estop", headers=foreign)
+    assert r.status_code == 403 and "X-CSRF-Token" in r.json()["detail"]
+
+
 def test_bearer_requests_are_not_affected_by_the_origin(api: Api) -> None:
     api.client.cookies.clear()
     headers = {**api.as_role("clinician"), "Origin": "https://evil.example"}
