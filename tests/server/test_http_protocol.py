@@ -201,3 +201,62 @@ def test_abort_drops_what_is_pending() -> None:
 
     fake = asyncio.run(scenario())
     assert fake.aborted and fake.sent == []
+
+
+class _QuickHeaders(CoalescingHttpToolsProtocol):
+    header_timeout_s = 0.5
+
+
+@pytest.fixture
+def quick_headers() -> Iterator[str]:
+    yield from _serve(_QuickHeaders)
+
+
+def _connect(base: str) -> socket.socket:
+    host, port = base.removeprefix("http://").split(":")
+    sock = socket.create_connection((host, int(port)), timeout=5)
+    return sock
+
+
+def _read_all(sock: socket.socket) -> bytes:
+    got = b""
+    while chunk := sock.recv(4096):
+        got += chunk
+    return got
+
+
+def test_a_client_that_sends_nothing_or_trickles_its_headers_is_cut_off(
+    quick_headers: str,
+) -> None:
+    """uvicorn alone keeps such a connection (and its file descriptor) open for good."""
+    silent = _connect(quick_headers)
+    t0 = time.monotonic()
+    assert b"408 Request Timeout" in _read_all(silent)  # the server closed it
+    assert time.monotonic() - t0 < 3.0
+    trickle = _connect(quick_headers)
+    t0 = time.monotonic()
+    trickle.sendall(b"GET /small HTTP/1.1\r\nHost: x\r\n")
+    closed = False
+    for _ in range(30):  # a header byte every 0.1 s: each byte would reset an idle timer
+        try:
+            trickle.sendall(b"X")
+        except OSError:
+            closed = True
+            break
+        time.sleep(0.1)
+    got = b"" if closed else _read_all(trickle)
+    assert closed or b"408" in got
+    assert time.monotonic() - t0 < 3.0
+    silent.close()
+    trickle.close()
+
+
+def test_requests_that_send_their_headers_in_time_are_served_on_a_kept_alive_connection(
+    quick_headers: str,
+) -> None:
+    with httpx.Client(base_url=quick_headers) as client:
+        for _ in range(3):
+            assert client.get("/small").json() == {"ok": True}
+            time.sleep(0.7)  # longer than the header deadline, idle between requests
+        r = client.get("/stream")  # a response that takes a while is not cut by it
+        assert r.text == "0;1;2;end"
