@@ -21,6 +21,13 @@ before the fault is lost, and the server answers the next request"):
   and a write (``POST /patients``) answered with a status that is not 5xx-but-503/500 (507
   naming the full disk counts as answered).
 
+A case registered with ``expects_stop=False`` (``hostile-body``: a 10 MB body sent during the
+trial) is not a fault that should stop the program: there "stops within 100 ms" does not apply
+and no stop time is measured; its target is the program **unaffected** instead: the trial
+completes (``completed``, every sample played, no fault such as ``HEARTBEAT_LOST``), and the
+outcome recorded, intact and answered hold as above. Its own checks and figures (the 413, the
+heartbeat's age) are ``Bench.checks`` and ``Bench.figures``.
+
 Cases are functions registered with :func:`case`; adding one is one function::
 
     @case("estop-during-stall", prepare=None)
@@ -31,7 +38,8 @@ Run (root: the disk cases mount tmpfs)::
 
     .venv/bin/python benchmarks/bench_faults.py [--trials 20] [--case recording-disk-full] [--json]
 
-Exit 0 when every case met the target in every trial.
+Exit 0 when every case met its target (a stop within 100 ms, or the program unaffected) in
+every trial.
 """
 
 from __future__ import annotations
@@ -57,8 +65,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from controller.link import LinkClient  # noqa: E402
 from server.recording import read_recording, sha256_file  # noqa: E402
 from tests.server.faults import fill, stopped_after, tmpfs  # noqa: E402
+from tests.server.hostile import AgeSampler, controller_cpu, raw_request  # noqa: E402
 from tests.server.live import PATIENT, LiveServer, prbs_protocol, wait_for  # noqa: E402
 
 __all__ = ["CASES", "Bench", "Case", "CaseReport", "Fault", "case", "main", "run_case"]
@@ -84,6 +94,8 @@ class Bench:
     trial_id: str
     #: Yes/no checks a case makes of its own fault (each must hold for the target).
     checks: dict[str, bool] = field(default_factory=dict)
+    #: Figures a case measures of its own fault (reported per case: median and max of trials).
+    figures: dict[str, float] = field(default_factory=dict)
 
 
 Prepare = Callable[[Path], contextlib.AbstractContextManager[Any]]
@@ -92,24 +104,31 @@ Prepare = Callable[[Path], contextlib.AbstractContextManager[Any]]
 @dataclass
 class Case:
     """A fault: ``inject`` makes it happen during a playing trial; ``prepare`` (a context
-    manager on the work directory) sets up what the server must start on (a mount)."""
+    manager on the work directory) sets up what the server must start on (a mount).
+    ``expects_stop``: the fault must stop the program within the target; False for one that
+    must leave it unaffected (the trial completes untripped; no stop time is measured)."""
 
     name: str
     inject: Callable[[Bench], Fault]
     prepare: Prepare | None = None
     trial_seconds: float = 4.0
+    expects_stop: bool = True
 
 
 CASES: dict[str, Case] = {}
 
 
 def case(
-    name: str, *, prepare: Prepare | None = None, trial_seconds: float = 4.0
+    name: str,
+    *,
+    prepare: Prepare | None = None,
+    trial_seconds: float = 4.0,
+    expects_stop: bool = True,
 ) -> Callable[[Callable[[Bench], Fault]], Callable[[Bench], Fault]]:
     """Register ``inject`` as the case ``name`` (a decorator)."""
 
     def register(inject: Callable[[Bench], Fault]) -> Callable[[Bench], Fault]:
-        CASES[name] = Case(name, inject, prepare, trial_seconds)
+        CASES[name] = Case(name, inject, prepare, trial_seconds, expects_stop)
         return inject
 
     return register
@@ -204,6 +223,72 @@ def estop_during_stall(bench: Bench) -> Fault:
     return Fault(at, lambda: _reset_after_estop(srv))
 
 
+#: What the hostile body may do to the server's heartbeat age, s (issue 13: under 50 ms; the
+#: controller's watchdog trips at 100 ms).
+HOSTILE_AGE_LIMIT_S = 0.050
+
+
+def _token(srv: LiveServer) -> str:
+    return str(srv.api().headers["Authorization"]).split(" ", 1)[1]
+
+
+@case("hostile-body", trial_seconds=3.0, expects_stop=False)
+def hostile_body(bench: Bench) -> Fault:
+    """A hostile 10 MB JSON body (5 million numbers) POSTed to ``/patients`` during the trial,
+    over real sockets (tests/server/hostile.py's ``raw_request``), anonymous and logged in,
+    each twice: by its headers alone (the answer must come before the body is sent: unread,
+    unparsed) and sent whole. Each must be a 413; the heartbeat's age, sampled every 2 ms from
+    the shared memory during the sends (and 0.25 s after), must stay under 50 ms. Nothing
+    should stop: the trial must complete untripped (the framework checks it). The senders run
+    on the controller's CPU, as the hostile clients in the tests do (a remote client takes no
+    CPU from the server; the controller's SCHED_FIFO thread pre-empts them)."""
+    srv = bench.server
+    body = b"[" + b"0," * 5_000_000 + b"0]"  # 10 000 001 bytes
+    who = {"anonymous": None, "logged in": _token(srv)}
+    hows = {"unread": 0.3, "sent whole": 0.0}  # raw_request's early_s: 0 sends it at once
+    # (status, seconds to the answer, answered before the body was sent); 0: no answer
+    answers = {f"{n} {h}": (0, float("nan"), False) for n in who for h in hows}
+
+    def send() -> None:
+        os.sched_setaffinity(0, controller_cpu())  # this thread only (Linux)
+        for name, token in who.items():
+            for how, early_s in hows.items():
+                with contextlib.suppress(OSError):
+                    answers[f"{name} {how}"] = raw_request(
+                        srv.port, "/api/v1/patients", body, token=token, early_s=early_s,
+                        timeout_s=10.0,
+                    )  # fmt: skip
+
+    link = LinkClient.attach(srv.station)
+    ages = AgeSampler(link)
+    ages.start()
+    try:
+        time.sleep(0.05)
+        at = time.time()
+        sender = threading.Thread(target=send, daemon=True)
+        sender.start()
+        sender.join(60.0)
+        time.sleep(0.25)  # whatever the sends leave the server to do
+    finally:
+        ages.stop()
+        link.detach()
+    for name in who:
+        status, _, early = answers[f"{name} unread"]
+        bench.checks[f"413 {name}, unread"] = status == 413 and early
+        status, _, early = answers[f"{name} sent whole"]
+        bench.checks[f"413 {name}, sent whole"] = status == 413 and not early
+    median_ms, p99_ms, max_ms = ages.summary_ms()
+    bench.checks["heartbeat age < 50 ms"] = max_ms < 1e3 * HOSTILE_AGE_LIMIT_S  # nan: False
+    bench.figures.update(
+        answer_unread_ms=1e3 * max(answers[f"{n} unread"][1] for n in who),
+        answer_sent_whole_ms=1e3 * max(answers[f"{n} sent whole"][1] for n in who),
+        heartbeat_age_median_ms=median_ms,
+        heartbeat_age_p99_ms=p99_ms,
+        heartbeat_age_max_ms=max_ms,
+    )
+    return Fault(at)
+
+
 # ---------------------------------------------------------------------- running a case
 @dataclass
 class TrialFigures:
@@ -218,6 +303,9 @@ class TrialFigures:
     samples_recorded: int | None = None  # in this trial's recording
     note: str = ""
     checks: dict[str, bool] = field(default_factory=dict)  # the case's own (Bench.checks)
+    figures: dict[str, float] = field(default_factory=dict)  # the case's own (Bench.figures)
+    #: completed, every sample played, no fault (what a case that expects no stop needs)
+    untripped: bool = False
 
 
 @dataclass
@@ -228,36 +316,65 @@ class CaseReport:
     trials: list[TrialFigures] = field(default_factory=list)
     audit_ok: bool | None = None
     ended_early: list[str] = field(default_factory=list)  # trials run again, and why
+    #: the case's target: a stop within STOP_TARGET_S (True), or the program unaffected
+    expects_stop: bool = True
 
     @property
     def stops(self) -> list[float]:
         return [t.stop_s for t in self.trials if t.stop_s is not None]
 
+    def figures(self) -> dict[str, dict[str, float]]:
+        """Each of the case's own figures over the trials: median and max."""
+        keys = sorted({k for t in self.trials for k in t.figures})
+        out = {}
+        for k in keys:
+            vals = [t.figures[k] for t in self.trials if k in t.figures]
+            out[k] = {"median": round(statistics.median(vals), 1), "max": round(max(vals), 1)}
+        return out
+
     def summary(self) -> dict[str, Any]:
         stops_ms = [1e3 * s for s in self.stops]
         return {
             "case": self.name,
+            "target": (
+                f"stop within {STOP_TARGET_S * 1e3:.0f} ms"
+                if self.expects_stop
+                else "unaffected (no stop expected: the trial completes untripped)"
+            ),
             "trials": len(self.trials),
             "stopped": len(stops_ms),
             "stop_median_ms": round(statistics.median(stops_ms), 1) if stops_ms else None,
             "stop_max_ms": round(max(stops_ms), 1) if stops_ms else None,
+            "completed_untripped": sum(t.untripped for t in self.trials),
             "outcome_recorded": sum(t.outcome is not None for t in self.trials),
             "intact": sum(t.intact for t in self.trials),
             "answered": sum(t.answered for t in self.trials),
             "checks_held": sum(all(t.checks.values()) for t in self.trials),
             "audit_ok": self.audit_ok,
             "ended_before_the_fault": len(self.ended_early),
+            "figures": self.figures(),
         }
 
     @property
     def met(self) -> bool:
+        """Every trial met the case's target: for a fault that must stop the program, a stop
+        within STOP_TARGET_S; for one that must not (``expects_stop`` False), the trial
+        completed untripped and no stop at all (the 100 ms does not apply, no stop time is
+        made up); and in both, the outcome recorded, what was stored intact, the next request
+        answered, the case's own checks held and the audit chain verified."""
         n = len(self.trials)
         s = self.summary()
+        if self.expects_stop:
+            target = (
+                s["stopped"] == n
+                and s["stop_max_ms"] is not None
+                and s["stop_max_ms"] <= 1e3 * STOP_TARGET_S
+            )
+        else:
+            target = s["completed_untripped"] == n and s["stopped"] == 0
         return bool(
             n
-            and s["stopped"] == n
-            and s["stop_max_ms"] is not None
-            and s["stop_max_ms"] <= 1e3 * STOP_TARGET_S
+            and target
             and s["outcome_recorded"] == n
             and s["intact"] == n
             and s["answered"] == n
@@ -309,10 +426,11 @@ def _one_trial(srv: LiveServer, c: Case, sid: str, pid: str, n: int) -> TrialFig
     bench = Bench(srv, sid, tid)
     fault = c.inject(bench)
     try:
-        try:
-            fig.stop_s = stopped_after(srv.station, fault.at, playing_at=playing)
-        except AssertionError as exc:
-            fig.note = str(exc)
+        if c.expects_stop:
+            try:
+                fig.stop_s = stopped_after(srv.station, fault.at, playing_at=playing)
+            except AssertionError as exc:
+                fig.note = str(exc)
         try:
             fig.answered = srv.api().get("/status", timeout=2.0).status_code == 200
             w = srv.api().post("/patients", json={**PATIENT, "code": f"F-{n}"}, timeout=2.0)
@@ -320,14 +438,23 @@ def _one_trial(srv: LiveServer, c: Case, sid: str, pid: str, n: int) -> TrialFig
             fig.answered &= w.status_code not in (500, 503)
         except Exception as exc:  # a timeout or a dropped connection: not answered
             fig.note += f" next request: {type(exc).__name__}"
-        end = time.monotonic() + 15.0
+        end = time.monotonic() + 15.0 + (0.0 if c.expects_stop else c.trial_seconds)
         t = _trial(srv, tid)
         while t["status"] in ("starting", "running") and time.monotonic() < end:
             time.sleep(0.1)
             t = _trial(srv, tid)
         if t["status"] not in ("starting", "running"):
             fig.outcome, fig.reason = t["status"], t["reason"]
-        if fig.stop_s is None:  # the program plays on: stop it as an operator would
+        fig.untripped = bool(
+            t["status"] == "completed" and not t["faults"] and t["samples_played"] == t["n_samples"]
+        )
+        if not c.expects_stop and not fig.untripped:
+            fig.note += (
+                f" disturbed: {t['status']} ({t['reason']}; faults {t['faults']}; played "
+                f"{t['samples_played']} of {t['n_samples']})"
+            )
+        playing_on = fig.stop_s is None if c.expects_stop else fig.outcome is None
+        if playing_on:  # the program plays on: stop it as an operator would
             with contextlib.suppress(Exception):
                 srv.api().post(f"/trials/{tid}/abort", json={"reason": "benchmark"})
             with contextlib.suppress(Exception):
@@ -335,6 +462,7 @@ def _one_trial(srv: LiveServer, c: Case, sid: str, pid: str, n: int) -> TrialFig
     finally:
         fault.undo()
         fig.checks = dict(bench.checks)
+        fig.figures = dict(bench.figures)
     after = _rows(srv, sid)
     changed = [k for k, v in before.items() if after.get(k) != v]
     for k, v in before.items():
@@ -371,7 +499,7 @@ def run_case(name: str, *, trials: int = 20, work: Path | None = None) -> CaseRe
     """Run case ``name`` for ``trials`` trials on a real server in ``work`` (a temporary
     directory by default); return its figures."""
     c = CASES[name]
-    report = CaseReport(name)
+    report = CaseReport(name, expects_stop=c.expects_stop)
     with contextlib.ExitStack() as stack:
         if work is None:
             work = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="bench-faults-")))
@@ -412,6 +540,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for r in reports:
             s = r.summary()
+            if not r.expects_stop:
+                print(_unaffected_line(r))
+                continue
             print(
                 f"{s['case']}: {s['stopped']}/{s['trials']} stopped, stop median "
                 f"{s['stop_median_ms']} ms, max {s['stop_max_ms']} ms (target "
@@ -422,6 +553,23 @@ def main(argv: list[str] | None = None) -> int:
                 f"{'met' if r.met else 'NOT met'}"
             )
     return 0 if all(r.met for r in reports) else 1
+
+
+def _unaffected_line(r: CaseReport) -> str:
+    """The summary line of a case that must leave the program unaffected."""
+    s = r.summary()
+    figs = "; ".join(f"{k} median {v['median']} max {v['max']}" for k, v in s["figures"].items())
+    failed = sorted({k for t in r.trials for k, ok in t.checks.items() if not ok})
+    return (
+        f"{s['case']}: no stop expected (target: the program unaffected, the 100 ms stop "
+        f"does not apply): {s['completed_untripped']}/{s['trials']} trials completed "
+        f"untripped, {s['stopped']} stopped; case checks held {s['checks_held']}/{s['trials']}"
+        f"{' (failed: ' + ', '.join(failed) + ')' if failed else ''}; {figs}; outcome recorded "
+        f"{s['outcome_recorded']}; stored before intact {s['intact']}; next request answered "
+        f"{s['answered']}; audit chain {'verifies' if s['audit_ok'] else 'BROKEN'}; "
+        f"{s['ended_before_the_fault']} trial(s) ended before the fault, run again; "
+        f"{'met' if r.met else 'NOT met'}"
+    )
 
 
 if __name__ == "__main__":
