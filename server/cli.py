@@ -10,13 +10,16 @@ runs it directly.
     limpact user add NAME --role ROLE [--password-file FILE]   (else the password from stdin)
     limpact user passwd NAME [--password-file FILE]
     limpact user list
-    limpact audit verify
+    limpact audit verify [--anchor FILE] [--anchor-key-file FILE] [--anchor-from FILE.zip ...]
+                         [--require-anchor]
     limpact export --out FILE.zip [--patient CODE ...]   (server/portable.py, docs/export.md)
     limpact import FILE.zip                               (into an empty installation)
 
 Every command honours ``--data-dir`` and ``LIMPACT_DATA_DIR`` (default ``./var``);
 ``LIMPACT_DATABASE_URL`` overrides where the database is. Bad arguments give one line naming the
-value and what is allowed, and exit code 2. ``audit verify`` exits 1 when the chain is broken.
+value and what is allowed, and exit code 2. ``audit verify`` exits 1 when the chain is broken,
+its tail was cut or rewritten behind an anchor, or an anchor line does not verify; with no anchor
+it warns on stderr (exit 0, or 1 with ``--require-anchor``).
 ``export`` and ``import`` print their progress on stderr and the result on stdout; a refused
 or failed one exits 2 with one line saying why (an import then has changed nothing).
 """
@@ -34,6 +37,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from server.db.engine import Database
+    from server.domain.anchor import Anchor
     from server.portable import Progress
     from server.services import AppServices
 
@@ -97,9 +101,39 @@ def _build_parser() -> argparse.ArgumentParser:
     audit = sub.add_parser("audit", help="the audit trail")
     asub = audit.add_subparsers(dest="audit_command", required=True, parser_class=_Parser)
     p = asub.add_parser(
-        "verify", help="check the hash chain; names every changed/removed/inserted row"
+        "verify",
+        help="check the hash chain against its anchors; names every changed/removed/inserted "
+        "row and a cut tail",
     )
     _add_data_dir(p)
+    p.add_argument(
+        "--anchor",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the anchor file (default $LIMPACT_AUDIT_ANCHOR or <data dir>/audit_anchor.jsonl)",
+    )
+    p.add_argument(
+        "--anchor-key-file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the anchor's key (default $LIMPACT_AUDIT_ANCHOR_KEY_FILE, else from the secret)",
+    )
+    p.add_argument(
+        "--anchor-from",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FILE.zip",
+        help="also check the audit head named by this limpact export archive or session "
+        "bundle (repeatable)",
+    )
+    p.add_argument(
+        "--require-anchor",
+        action="store_true",
+        help="exit 1 when there is no anchor file to check against",
+    )
 
     p = sub.add_parser(
         "export", help="write the database (or chosen patients) and recordings to a zip file"
@@ -281,20 +315,83 @@ def _user(args: argparse.Namespace) -> int:
         services.db.close()
 
 
-def _audit(args: argparse.Namespace) -> int:
-    from server.domain.audit import verify
+def _archive_anchor(path: Path) -> Anchor:
+    """The audit head that an export archive (``manifest.json``) or a session bundle
+    (``session.json``) recorded, as an anchor."""
+    import json
+    import zipfile
 
+    from server.domain.anchor import Anchor
+    from server.portable import MANIFEST_NAME, PortableError, read_manifest
+
+    where = f"--anchor-from {str(path)!r}"
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = set(zf.namelist())
+            if MANIFEST_NAME in names:
+                manifest = read_manifest(zf)
+                return Anchor(
+                    manifest.audit.source_head_seq,
+                    manifest.audit.source_head_hash,
+                    manifest.created_at.isoformat(),
+                    "limpact export",
+                    str(path),
+                )
+            if "session.json" in names:
+                head = json.loads(zf.read("session.json")).get("audit")
+                if (
+                    isinstance(head, dict)
+                    and isinstance(head.get("head_seq"), int)
+                    and isinstance(head.get("head_hash"), str)
+                    and isinstance(head.get("at"), str)
+                ):
+                    return Anchor(
+                        head["head_seq"], head["head_hash"], head["at"], "session export", str(path)
+                    )
+                raise ValueError(f"{where}: its session.json names no audit head (an older bundle)")
+    except (OSError, zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{where} cannot be read: {exc}") from None
+    except PortableError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    raise ValueError(
+        f"{where} has neither {MANIFEST_NAME} nor session.json; allowed: an archive of limpact "
+        "export or a session bundle"
+    )
+
+
+def _audit(args: argparse.Namespace) -> int:
+    from server.core.config import read_key_file
+    from server.domain.anchor import anchor_key, verify_anchored
+
+    extra = [_archive_anchor(path) for path in args.anchor_from]
+    key_file = args.anchor_key_file
+    akey = None if key_file is None else anchor_key(read_key_file(key_file, "--anchor-key-file"))
     services = _open(args)
     try:
         with services.db.reader() as session:
-            report = verify(session=session, key=services.audit_key)
+            report = verify_anchored(
+                session=session,
+                key=services.audit_key,
+                anchor_path=args.anchor or services.anchor.path,
+                anchor_key=akey or services.anchor.key,
+                extra=extra,
+            )
     finally:
         services.db.close()
+    for warning in report.warnings:
+        sys.stderr.write(f"limpact: warning: {warning}\n")
     if report.ok:
-        print(
+        line = (
             f"audit trail ok: {report.rows} rows, head seq {report.head_seq}, "
             f"hash {report.head_hash}"
         )
+        if report.newest_anchor is not None:
+            newest = report.newest_anchor.describe()
+            line += f"; {report.anchors} anchor(s) agree, the newest {newest}"
+        print(line)
+        if args.require_anchor and report.warnings:
+            print("audit trail NOT ANCHORED: --require-anchor and no anchor to check against")
+            return 1
         return 0
     for p in report.problems:
         print(f"audit {p.kind}: {p.message}")
@@ -378,6 +475,10 @@ def _export(args: argparse.Namespace) -> int:
     print(
         f"exported {_counts(result.counts)}, {result.recordings} recordings to {result.path} "
         f"({result.bytes} bytes, sha256 {result.sha256})"
+    )
+    print(
+        f"audit head at export: seq {result.source_head_seq}, hash {result.source_head_hash} "
+        f"(limpact audit verify --anchor-from {result.path} checks the chain still has it)"
     )
     return 0
 

@@ -4,7 +4,8 @@
 Trials without a readable recording (refused, or lost) are left out of the bundle and listed
 in ``session.json`` with their status and reason. Event onsets are shifted to the recording's
 time: the recording starts when the trial is armed, the program a few ticks later, at the
-first RUNNING sample.
+first RUNNING sample. ``session.json`` also names the audit chain's head (seq, hash, time) as the
+export read it, an anchor of the chain kept wherever the bundle goes.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from server.bids import ExportTrial, export_session
 from server.core.errors import ConflictError
 from server.crud.sessions import get_session
 from server.db.models import (
+    AuditHead,
     Checklist,
     ChecklistStep,
     Fit,
@@ -28,6 +30,7 @@ from server.db.models import (
     SessionEvent,
     Trial,
     User,
+    utcnow,
 )
 from server.domain import audit
 from server.recording import read_recording
@@ -94,6 +97,7 @@ def export_session_bundle(
         )
         protocols = {t.protocol_id: s.get(Protocol, t.protocol_id) for t in trials if t.protocol_id}
         operator = s.get(User, clinical.operator_id)
+        head = s.get(AuditHead, 1)
         export_trials: list[ExportTrial] = []
         trial_meta: list[dict[str, Any]] = []
         for t in trials:
@@ -197,6 +201,13 @@ def export_session_bundle(
                 {"ts": e.ts.isoformat(), "kind": e.kind, "detail": e.detail} for e in events
             ],
             "trials": trial_meta,
+            # The audit chain's head as this export read it: an anchor outside the database
+            # (limpact audit verify --anchor-from <bundle> checks that the chain still has it).
+            "audit": {
+                "head_seq": head.last_seq if head else 0,
+                "head_hash": head.last_hash if head else audit.GENESIS_HASH,
+                "at": utcnow().isoformat(timespec="microseconds"),
+            },
         }
         code, sid = patient.code, clinical.id
         participant = {"sex": patient.sex, "year_of_birth": patient.birth_year}

@@ -3,11 +3,14 @@
 The database is opened and migrated (``alembic upgrade head``) when the app is built, so the
 app serves even where the ASGI lifespan does not run (schemathesis in-process). The lifespan
 starts and stops the controller side: the station monitor (heartbeat, telemetry figures) and,
-unless told not to, the supervised controller child process.
+unless told not to, the supervised controller child process. It also anchors the audit chain
+(server/domain/anchor.py) at start and stop and every ``audit_anchor_interval_s`` between.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import gc
 import logging
 import os
@@ -47,6 +50,14 @@ def _keep_off_the_controllers_cpu() -> None:
             )
     except (AttributeError, OSError) as exc:  # not Linux, or not allowed
         logger.info("could not set the server's CPU affinity: %s", exc)
+
+
+async def _anchor_periodically(svc: AppServices) -> None:
+    """Anchor the audit chain every ``audit_anchor_interval_s`` (default daily) while the server
+    runs, on a worker thread (a database read and a file append with fsync)."""
+    while True:
+        await asyncio.sleep(svc.settings.audit_anchor_interval_s)
+        await asyncio.to_thread(svc.anchor_audit, "interval")
 
 
 def create_app(
@@ -91,6 +102,8 @@ def create_app(
             _keep_off_the_controllers_cpu()
         if svc.trials is not None:
             svc.dry_runner.warm()  # after the affinity: the worker keeps off the controller too
+        svc.anchor_audit("server.start")  # the audit head, outside the database
+        anchoring = asyncio.create_task(_anchor_periodically(svc))
         # Everything imported and built so far (~260k objects: FastAPI, SQLAlchemy, pinocchio,
         # numba) lives as long as the process. Out of the collector's sight, a full collection
         # takes microseconds instead of ~50 ms, a pause that would hold up the station
@@ -102,6 +115,9 @@ def create_app(
         try:
             yield
         finally:
+            anchoring.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await anchoring
             if svc.trials is not None:
                 svc.trials.shutdown()
             svc.dry_runner.close()
@@ -109,6 +125,7 @@ def create_app(
                 svc.supervisor.stop()
             if svc.monitor is not None:
                 svc.monitor.stop()
+            svc.anchor_audit("server.stop")  # after the last rows a stopping server writes
             if svc.server_lock is not None:
                 os.close(svc.server_lock)  # releases the data directory for the next server
                 svc.server_lock = None

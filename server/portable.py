@@ -381,6 +381,8 @@ class ExportResult:
     recording_bytes: int
     missing_recordings: list[MissingRecording]
     source_chain_ok: bool
+    source_head_seq: int  # the audit chain's head in the manifest (an anchor to keep)
+    source_head_hash: str
 
 
 def _selection(codes: Sequence[str] | None) -> dict[str, Select[Any]]:
@@ -517,6 +519,8 @@ def export_archive(
         recording_bytes=sum(r.bytes for r in manifest.recordings),
         missing_recordings=manifest.missing_recordings,
         source_chain_ok=manifest.audit.source_chain_ok,
+        source_head_seq=manifest.audit.source_head_seq,
+        source_head_hash=manifest.audit.source_head_hash,
     )
 
 

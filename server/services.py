@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
 
 from controller.link import LinkClient, LinkError
 from server.core.config import Settings
@@ -27,8 +28,9 @@ from server.crud.auth import recent_login_events
 from server.crud.protocols import seed_builtins
 from server.db.engine import Database
 from server.db.migrate import upgrade
-from server.db.models import ClinicalSession, SessionEvent, utcnow
+from server.db.models import AuditHead, ClinicalSession, SessionEvent, utcnow
 from server.domain import audit
+from server.domain.anchor import Anchor, AnchorWriter, anchor_key
 from server.domain.audit import audit_key
 from server.dryruns import DryRunCache, DryRunner
 from server.station import StationMonitor, take_station_lock
@@ -105,6 +107,7 @@ class AppServices:
     passwords: Passwords
     keys: TokenKeys
     audit_key: bytes
+    anchor: AnchorWriter  # the audit chain's anchor file (server/domain/anchor.py)
     limiter: LoginThrottle
     monitor: StationMonitor | None = None
     supervisor: ControllerSupervisor | None = None
@@ -129,6 +132,7 @@ class AppServices:
             ),
             keys=TokenKeys(secret.encode()),
             audit_key=audit_key(secret),
+            anchor=AnchorWriter(settings.audit_anchor_path, anchor_key(settings.anchor_secret())),
             limiter=LoginThrottle(
                 ThrottlePolicy(
                     free_failures=settings.login_free_failures,
@@ -141,6 +145,28 @@ class AppServices:
                 )
             ),
         )
+
+    def anchor_audit(self, why: str) -> Anchor | None:
+        """Append the audit chain's current head to the anchor file (``why``: what asks).
+
+        A failure is logged, not raised: the change that asked is committed already, and the
+        next anchor (at the latest the daily one) covers what this one would have."""
+        try:
+            with self.db.reader() as session:
+                head = session.get(AuditHead, 1)
+                if head is None:
+                    return None
+                seq, head_hash = head.last_seq, head.last_hash
+            return self.anchor.write(seq=seq, head_hash=head_hash, why=why)
+        except (OSError, SQLAlchemyError) as exc:  # a full or unmounted disk, a lost database
+            logger.error(
+                "the audit chain was not anchored (%s) in %s: %s; a cut of its newest rows is "
+                "seen only against an earlier anchor",
+                why,
+                self.anchor.path,
+                exc,
+            )
+            return None
 
 
 def default_controller_command(settings: Settings) -> list[str]:

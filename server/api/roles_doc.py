@@ -28,7 +28,8 @@ viewer < operator < clinician < admin.
 - Login and health need no login. State-changing requests made with the browser cookie also
   need the `X-CSRF-Token` header and must come from the server's own origin (403 with
   `Sec-Fetch-Site: cross-site`/`same-site` or a foreign `Origin`; no `Origin` at all passes);
-  bearer-token requests need neither. The login routes refuse a foreign origin too.
+  bearer-token requests need neither. The login routes refuse a foreign origin too. The
+  e-stop needs the CSRF token but is never refused for its origin.
 - **429** (login routes only): too many failed logins; `Retry-After` says when to try again.
   The throttle is per (account, address) with growing delays, per known browser, and capped per
   address and per account (docs/server.md, "Login throttling"); no account is ever locked.

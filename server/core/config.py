@@ -9,6 +9,14 @@ There is no built-in secret. The secret that keys session tokens and the audit c
 ``<data dir>/secret_key``; :func:`load_or_create_secret` generates it on first start (32 random
 bytes, mode 0600) and refuses to start with a file that is too short, a known placeholder, or
 readable by group or others (as full-stack-fastapi-template refuses ``changethis``).
+
+The audit chain's anchor (server/domain/anchor.py) is a file of signed head hashes kept apart
+from the database: ``LIMPACT_AUDIT_ANCHOR`` (default ``<data dir>/audit_anchor.jsonl``; a path on
+another disk or host is better), signed with a key derived from the secret, or from the file
+``LIMPACT_AUDIT_ANCHOR_KEY_FILE`` so that the anchor's key can live apart from the data. That
+file is never created here (a key file that appears by itself on a verifying host would make
+every anchor look forged): :func:`read_key_file` refuses one that is missing, too short, a
+placeholder or readable by group or others.
 """
 
 from __future__ import annotations
@@ -25,16 +33,19 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from server.db.read_cache import DEFAULT_ROWS
 
 __all__ = [
+    "ANCHOR_FILE_NAME",
     "DEFAULT_DATA_DIR",
     "PLACEHOLDER_SECRETS",
     "SECRET_FILE_NAME",
     "InsecureSecretError",
     "Settings",
     "load_or_create_secret",
+    "read_key_file",
 ]
 
 DEFAULT_DATA_DIR = Path("var")
 SECRET_FILE_NAME = "secret_key"
+ANCHOR_FILE_NAME = "audit_anchor.jsonl"
 #: Values that are never accepted as a secret (the usual template defaults).
 PLACEHOLDER_SECRETS = frozenset({"changethis", "secret", "changeme", "password", "default"})
 _MIN_SECRET_CHARS = 32
@@ -72,6 +83,12 @@ class Settings(BaseSettings):
     argon2_time_cost, argon2_memory_kib, argon2_parallelism : password hashing cost
     read_cache_rows : rows of light reads' results kept between commits (SQLite only; 0: no
         cache; server/db/read_cache.py)
+    audit_anchor : the audit chain's anchor file (``LIMPACT_AUDIT_ANCHOR``; default
+        ``<data_dir>/audit_anchor.jsonl``)
+    audit_anchor_key_file : file of the anchor's signing key (``LIMPACT_AUDIT_ANCHOR_KEY_FILE``;
+        default: a key derived from the secret)
+    audit_anchor_interval_s : a running server anchors the chain this often besides at start,
+        stop and each session close, s (default one day)
     """
 
     model_config = SettingsConfigDict(env_prefix="LIMPACT_", extra="ignore")
@@ -104,6 +121,9 @@ class Settings(BaseSettings):
     argon2_parallelism: int = Field(default=4, ge=1, le=16)
     read_cache_rows: int = Field(default=DEFAULT_ROWS, ge=0, le=1_000_000)
     secret_key: SecretStr | None = Field(default=None, exclude=True)
+    audit_anchor: Path | None = None
+    audit_anchor_key_file: Path | None = None
+    audit_anchor_interval_s: float = Field(default=24 * 3600.0, ge=1.0, le=7 * 24 * 3600.0)
 
     @field_validator("secret_key")
     @classmethod
@@ -148,6 +168,17 @@ class Settings(BaseSettings):
             return self.secret_key.get_secret_value()
         return load_or_create_secret(self.data_dir)
 
+    @property
+    def audit_anchor_path(self) -> Path:
+        """The anchor file: ``audit_anchor`` if set, else ``<data_dir>/audit_anchor.jsonl``."""
+        return self.audit_anchor or self.data_dir / ANCHOR_FILE_NAME
+
+    def anchor_secret(self) -> str:
+        """What the anchor's key is derived from: the key file if set, else the secret."""
+        if self.audit_anchor_key_file is not None:
+            return read_key_file(self.audit_anchor_key_file, "LIMPACT_AUDIT_ANCHOR_KEY_FILE")
+        return self.secret()
+
 
 def _check_secret(value: str, where: str) -> str:
     if value.strip().lower() in PLACEHOLDER_SECRETS:
@@ -176,10 +207,35 @@ def load_or_create_secret(data_dir: Path) -> str:
     else:
         with os.fdopen(fd, "w") as f:
             f.write(secrets.token_urlsafe(48) + "\n")
+    return _read_private(path, str(path))
+
+
+def _read_private(path: Path, where: str) -> str:
     mode = stat.S_IMODE(path.stat().st_mode)
     if mode & 0o077:
         raise InsecureSecretError(
-            f"{path} has mode {mode:o}; allowed: 600 (readable by its owner only); "
+            f"{where} has mode {mode:o}; allowed: 600 (readable by its owner only); "
             f"run: chmod 600 {path}"
         )
-    return _check_secret(path.read_text().strip(), str(path))
+    return _check_secret(path.read_text().strip(), where)
+
+
+def read_key_file(path: Path, setting: str) -> str:
+    """The key in ``path`` (named ``setting`` in messages), which must already exist.
+
+    Raises
+    ------
+    InsecureSecretError
+        The file is missing or unreadable, readable or writable by group or others, too short,
+        or a placeholder.
+    """
+    where = f"{path} ({setting})"
+    try:
+        return _read_private(path, where)
+    except FileNotFoundError:
+        raise InsecureSecretError(
+            f"{where} does not exist; make one with: (umask 077; python3 -c 'import secrets; "
+            f"print(secrets.token_urlsafe(48))' > {path})"
+        ) from None
+    except OSError as exc:
+        raise InsecureSecretError(f"{where} cannot be read: {exc.strerror}") from None

@@ -15,6 +15,12 @@ refuses UPDATE and DELETE of ``audit_log`` (triggers from the migration), and th
 locked while appending (``SELECT ... FOR UPDATE`` on PostgreSQL; SQLite writers hold the write
 lock from ``BEGIN IMMEDIATE``), so appends from concurrent requests form one chain.
 ``seq`` is not part of the hashed content: it is the position, which the chain itself checks.
+
+The head row sits in the same database as the rows, so someone who deletes the newest rows can
+set the head to the new last row and the shortened chain verifies. :func:`verify` can therefore
+also take *anchors*, heads recorded outside the database (server/domain/anchor.py, export
+manifests): an anchored seq beyond the chain's end is a **cut** tail, an anchored row whose
+hash differs was **rewritten** (changed and signed again with the key).
 """
 
 from __future__ import annotations
@@ -23,13 +29,17 @@ import datetime as dt
 import hashlib
 import hmac
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from server.db.models import AuditEntry, AuditHead, User, utcnow
+
+if TYPE_CHECKING:
+    from server.domain.anchor import Anchor
 
 __all__ = [
     "GENESIS_HASH",
@@ -167,7 +177,8 @@ def list_entries(
 
 @dataclass(frozen=True)
 class AuditProblem:
-    """One row that does not verify: ``kind`` is changed, removed, inserted or head."""
+    """One row that does not verify: ``kind`` is changed, removed, inserted, renumbered or head;
+    against anchors also cut, rewritten, or anchor (an anchor line that does not verify)."""
 
     seq: int
     kind: str
@@ -182,10 +193,14 @@ class VerifyReport:
     head_seq: int = 0
     head_hash: str = GENESIS_HASH
     problems: list[AuditProblem] = field(default_factory=list)
+    anchors: int = 0  # how many anchors were checked
+    newest_anchor: Anchor | None = None  # the one with the highest seq
+    warnings: list[str] = field(default_factory=list)  # e.g. no anchor to check against
 
     @property
     def ok(self) -> bool:
-        """True when every row verifies and the head names the newest row."""
+        """True when every row verifies, the head names the newest row and every anchor
+        agrees (warnings do not count)."""
         return not self.problems
 
 
@@ -193,9 +208,18 @@ def _describe(e: AuditEntry) -> str:
     return f"seq {e.seq} ({e.ts}, {e.action} {e.target_type} {e.target_id or '-'})"
 
 
-def verify(*, session: Session, key: bytes, batch: int = 1000) -> VerifyReport:
-    """Walk the whole chain and report every changed, removed or inserted row."""
+def verify(
+    *, session: Session, key: bytes, batch: int = 1000, anchors: Sequence[Anchor] = ()
+) -> VerifyReport:
+    """Walk the whole chain and report every changed, removed or inserted row; with
+    ``anchors``, also a cut tail and rewritten rows (:func:`_check_anchors`)."""
     report = VerifyReport()
+    anchored: dict[int, list[Anchor]] = {}
+    for a in anchors:
+        if a.seq > 0:  # an anchor of the empty chain says nothing
+            anchored.setdefault(a.seq, []).append(a)
+    stored: dict[int, AuditEntry] = {}  # the anchored rows as they are
+    last_row: AuditEntry | None = None
     head = session.execute(select(AuditHead).where(AuditHead.id == 1)).scalar_one_or_none()
     rows = session.execute(select(AuditEntry).order_by(AuditEntry.seq)).scalars().yield_per(batch)
     prev_hash = GENESIS_HASH  # row_hash of the last row that belongs to the chain
@@ -218,6 +242,9 @@ def verify(*, session: Session, key: bytes, batch: int = 1000) -> VerifyReport:
 
     for row in rows:
         report.rows += 1
+        last_row = row
+        if row.seq in anchored:
+            stored[row.seq] = row
         if pending is not None:
             settle(pending, row.prev_hash)
             pending = None
@@ -245,6 +272,8 @@ def verify(*, session: Session, key: bytes, batch: int = 1000) -> VerifyReport:
         prev_hash, prev_seq = row.row_hash, row.seq
     if pending is not None:
         settle(pending, head.last_hash if head is not None else None)
+    if anchored:
+        _check_anchors(report, anchored, stored, last_row)
     if head is None:
         report.problems.append(AuditProblem(0, "head", "the audit head row is missing"))
         return report
@@ -263,3 +292,58 @@ def verify(*, session: Session, key: bytes, batch: int = 1000) -> VerifyReport:
             )
             report.problems.append(AuditProblem(head.last_seq, "head", msg))
     return report
+
+
+def _check_anchors(
+    report: VerifyReport,
+    anchored: dict[int, list[Anchor]],
+    stored: dict[int, AuditEntry],
+    last_row: AuditEntry | None,
+) -> None:
+    """Compare each anchor with the row it names.
+
+    An anchored seq beyond the last row means the tail was cut (the anchor proves that row
+    existed); an anchored row that is there with another hash means the chain was rewritten at
+    or before it. An anchored row missing inside the chain is reported by the walk (removed).
+    """
+    everyone = [a for group in anchored.values() for a in group]
+    report.anchors = len(everyone)
+    report.newest_anchor = max(everyone, key=lambda a: (a.seq, a.at))
+    end = last_row.seq if last_row is not None else 0
+    beyond = [a for a in everyone if a.seq > end]
+    if beyond:
+        newest = max(beyond, key=lambda a: (a.seq, a.at))
+        missing = newest.seq - end
+        span = f"seq {end + 1}" if missing == 1 else f"seq {end + 1}-{newest.seq}"
+        tail = f"seq {end} ({last_row.ts})" if last_row is not None else "nothing (no rows)"
+        report.problems.append(
+            AuditProblem(
+                end + 1,
+                "cut",
+                f"the tail of the chain was cut: {missing} anchored row(s) are missing ({span}; "
+                f"rows after seq {newest.seq}, if any, cannot be counted); the last anchor names "
+                f"seq {newest.seq} with hash {newest.head_hash}, anchored {newest.at} "
+                f"({newest.why}; {newest.source}); the chain now ends at {tail}",
+            )
+        )
+    differ = sorted(
+        seq
+        for seq, row in stored.items()
+        if any(a.head_hash != row.row_hash for a in anchored[seq])
+    )
+    agree = [seq for seq in stored if seq not in differ]
+    if differ:
+        first = differ[0]
+        row = stored[first]
+        a = next(a for a in anchored[first] if a.head_hash != row.row_hash)
+        after = max((seq for seq in agree if seq < first), default=0)
+        report.problems.append(
+            AuditProblem(
+                first,
+                "rewritten",
+                f"the chain was rewritten: row {_describe(row)} has hash {row.row_hash}, but the "
+                f"anchor of {a.at} ({a.why}; {a.source}) names hash {a.head_hash}; rows between "
+                f"seq {after + 1} and {first} were replaced and signed again with the key "
+                f"({len(differ)} anchored row(s) disagree)",
+            )
+        )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 __all__ = ["AuditEntryPublic", "AuditPage", "AuditProblemPublic", "AuditVerifyPublic"]
 
@@ -33,7 +33,9 @@ class AuditPage(BaseModel):
 
 
 class AuditProblemPublic(BaseModel):
-    """A row that does not verify."""
+    """A row that does not verify (kind changed, removed, inserted, renumbered, head), a cut
+    tail or rewritten rows seen against an anchor (cut, rewritten), or an anchor line that does
+    not verify (anchor)."""
 
     seq: int
     kind: str
@@ -48,3 +50,7 @@ class AuditVerifyPublic(BaseModel):
     head_seq: int
     head_hash: str
     problems: list[AuditProblemPublic]
+    anchors: int = Field(description="anchors (heads kept outside the database) checked")
+    warnings: list[str] = Field(
+        description="e.g. 'no anchor; a cut tail cannot be detected' (not a problem: ok stays)"
+    )

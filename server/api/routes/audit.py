@@ -14,6 +14,7 @@ from server.api.deps import ClinicianUser, ServicesDep, SessionDep
 from server.api.responses import AUTH, UNAVAILABLE, responses
 from server.api.routing import api_router, light_read
 from server.domain import audit
+from server.domain.anchor import verify_anchored
 from server.schemas.audit import AuditEntryPublic, AuditPage, AuditProblemPublic, AuditVerifyPublic
 
 __all__ = ["router"]
@@ -91,10 +92,15 @@ def list_audit(
 @router.get(
     "/verify",
     response_model=AuditVerifyPublic,
-    summary="Walk the hash chain and report every bad row",
+    summary="Walk the hash chain, check it against the anchor file, report every bad row",
 )
 def verify_audit(session: SessionDep, services: ServicesDep, _: ClinicianUser) -> AuditVerifyPublic:
-    report = audit.verify(session=session, key=services.audit_key)
+    report = verify_anchored(
+        session=session,
+        key=services.audit_key,
+        anchor_path=services.anchor.path,
+        anchor_key=services.anchor.key,
+    )
     return AuditVerifyPublic(
         ok=report.ok,
         rows=report.rows,
@@ -103,4 +109,6 @@ def verify_audit(session: SessionDep, services: ServicesDep, _: ClinicianUser) -
         problems=[
             AuditProblemPublic(seq=p.seq, kind=p.kind, message=p.message) for p in report.problems
         ],
+        anchors=report.anchors,
+        warnings=report.warnings,
     )

@@ -162,6 +162,7 @@ def close_session(
         session=session, key=services.audit_key, actor=user, clinical=s, reason=body.reason
     )
     session.commit()
+    services.anchor_audit("session.close")  # the head, with this close, outside the database
     return crud.session_public(session=session, clinical=s, controller=controller_view(services))
 
 
