@@ -193,6 +193,25 @@ def _read_password(args: argparse.Namespace) -> str:
     return sys.stdin.readline().rstrip("\r\n")
 
 
+#: The open-file limit `limpact serve` asks for (at most the hard limit).
+OPEN_FILES_WANTED = 65536
+
+
+def _raise_open_file_limit() -> int:
+    """Raise this process's soft open-file limit towards :data:`OPEN_FILES_WANTED` (never above
+    the hard limit, never lower than it was); return the limit in force. At the usual soft
+    limit of 1024, a burst of connections (each one file descriptor) could leave the server
+    none for the operator's requests, the e-stop included."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    wanted = OPEN_FILES_WANTED if hard == resource.RLIM_INFINITY else min(OPEN_FILES_WANTED, hard)
+    if soft != resource.RLIM_INFINITY and soft < wanted:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (wanted, hard))
+        soft = wanted
+    return int(soft)
+
+
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -205,6 +224,7 @@ def _serve(args: argparse.Namespace) -> int:
     settings = _settings(args)
     assert isinstance(settings, Settings)
     check_station(settings.station)
+    _raise_open_file_limit()
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )

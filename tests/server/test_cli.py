@@ -199,3 +199,25 @@ def test_serve_starts_supervises_and_stops_the_controller(tmp_path: Path) -> Non
         assert proc.wait(timeout=20) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal
     with pytest.raises(ProcessLookupError):
         os.kill(child, 0)
+
+
+def test_serve_raises_its_open_file_limit_from_a_low_soft_limit() -> None:
+    """Each connection is a file descriptor: at a soft limit of 256 a burst of connections
+    would leave the server none for the operator's e-stop."""
+    code = (
+        "import resource\n"
+        "soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)\n"
+        "resource.setrlimit(resource.RLIMIT_NOFILE, (256, hard))\n"
+        "from server.cli import OPEN_FILES_WANTED, _raise_open_file_limit\n"
+        "got = _raise_open_file_limit()\n"
+        "now = resource.getrlimit(resource.RLIMIT_NOFILE)[0]\n"
+        "want = OPEN_FILES_WANTED if hard == resource.RLIM_INFINITY else "
+        "min(OPEN_FILES_WANTED, hard)\n"
+        "print(got, now, want)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    ).stdout.split()
+    got, now, want = (int(v) for v in out)
+    assert got == now == want
+    assert want > 256
