@@ -92,6 +92,8 @@ PENDING_DIR = "pending-outcomes"
 #: How often, and for how long, an outcome that could not be stored is tried again (s).
 OUTCOME_RETRY_PERIOD_S = 0.5
 OUTCOME_RETRY_S = 3600.0
+#: How long an abort after a trial's end waits for a view of the station newer than the end (s).
+_NEWER_VIEW_WAIT_S = 0.3
 
 
 def trial_public(t: Trial, protocol: Protocol) -> TrialPublic:
@@ -677,10 +679,18 @@ class TrialManager:
         station still plays after the trial's runner ended. The STOP goes out first; the
         audit row after it (on a full data disk it is logged instead)."""
         a = self._active
-        running = a is not None and a.trial_id == trial_id and a.runner.result is None
+        mine = a is not None and a.trial_id == trial_id
+        running = mine and a is not None and a.runner.result is None
+        other = a is not None and not mine and a.runner.result is None
         monitor = self.services.monitor
         snap = monitor.snapshot() if monitor is not None else None
-        playing = snap is not None and snap.safety_state in ("ARMED", "RUNNING")
+        playing = not running and not other and self._station_plays(a)
+        if other:
+            assert a is not None
+            raise ConflictError(
+                f"trial {trial_id} is not running; the station plays trial {a.trial_id} "
+                "(abort that one)"
+            )
         if not running and not playing:
             text = f"trial {trial_id} is not running; nothing to abort"
             if a is not None and a.trial_id == trial_id and a.runner.result is not None:
@@ -718,6 +728,28 @@ class TrialManager:
             logger.error("abort of trial %s not audited (the data disk is full)", trial_id)
         if not ack.accepted:
             raise ConflictError(f"the controller refused the stop: {ack.reason}")
+
+    def _station_plays(self, a: _Active | None) -> bool:
+        """Whether the station still plays (ARMED or RUNNING) after the runner of ``a`` (the
+        last trial, or None) ended. Its newest sample, read now; with the trial's link gone,
+        the monitor's view once it is newer than the end the runner saw (it is refreshed every
+        0.1 s: an older one would still show the program the runner saw stop)."""
+        live = a.runner.station_state() if a is not None else None
+        if live is not None:
+            return live in (SafetyState.ARMED, SafetyState.RUNNING)
+        monitor = self.services.monitor
+        if monitor is None:
+            return False
+        result = a.runner.result if a is not None else None
+        ended = result.ended_tick if result is not None else None
+        deadline = time.monotonic() + _NEWER_VIEW_WAIT_S
+        while True:
+            snap = monitor.snapshot()
+            if ended is None or (snap.tick is not None and snap.tick > ended):
+                return snap.armed_or_running
+            if time.monotonic() >= deadline:
+                return False  # no view newer than the end: the runner saw the program stop
+            time.sleep(0.01)
 
     def wait_idle(self, timeout_s: float) -> bool:
         """Wait until no trial runs (tests, shutdown)."""

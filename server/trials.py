@@ -360,6 +360,16 @@ class TrialRunner:
             "status": self.result.status if self.result else "running",
         }
 
+    def station_state(self) -> SafetyState | None:
+        """The station's safety state in its newest sample, read now into a buffer of this
+        call's own (None before the first sample or once the link is gone)."""
+        buf = np.zeros_like(self._last)
+        try:
+            got = self.client.newest(buf)
+        except Exception:  # the link may be detached after the trial
+            return None
+        return SafetyState(int(buf[self._i_state])) if got else None
+
     def stop(self, reason: str = "stopped by the operator") -> Ack:
         """Stop the program (the station holds where the arm is; no fault is latched)."""
         self._stop_requested = reason

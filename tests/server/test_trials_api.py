@@ -286,11 +286,29 @@ def test_abort_stops_the_trial_and_keeps_its_reason(live: Api) -> None:
     assert t["status"] == "aborted" and "patient asked to stop" in t["reason"]
     assert 0 < t["samples_played"] < t["n_samples"]
     assert t["lost_samples"] == 0
-    # a finished trial cannot be aborted again
+    # a finished trial cannot be aborted again (right after its end: the answer must not come
+    # from a view of the station older than the end)
     r = live.client.post(
         f"/api/v1/trials/{tid}/abort", json={"reason": "again"}, headers=live.as_role("operator")
     )
-    assert r.status_code == 409
+    assert r.status_code == 409, r.text
+    # nor can its abort stop the next trial the station plays
+    nxt = _start(live, s["id"], p["id"])
+    assert nxt.status_code == 201, nxt.text
+    nid = nxt.json()["id"]
+    _wait_past(live, nid, 1.0)
+    r = live.client.post(
+        f"/api/v1/trials/{tid}/abort", json={"reason": "old"}, headers=live.as_role("operator")
+    )
+    assert r.status_code == 409 and nid in r.json()["detail"], r.text
+    assert live.client.get(
+        f"/api/v1/trials/{nid}/progress", headers=live.as_role("viewer")
+    ).json()["status"] == "running"
+    r = live.client.post(
+        f"/api/v1/trials/{nid}/abort", json={"reason": "done"}, headers=live.as_role("operator")
+    )
+    assert r.status_code == 200, r.text
+    assert _finish(live, nid)["status"] == "aborted"
 
 
 def test_a_protocol_the_dry_run_says_would_trip_is_refused_before_anything_moves(
