@@ -84,7 +84,11 @@ def _free_port() -> int:
 
 
 def _serve(data: Path, port: int, *extra: str) -> subprocess.Popen[str]:
+    """``limpact serve`` on ``data``; on a station of its own unless ``extra`` names one (one
+    server per station: a console or another test on 'default' would refuse it, exit 2)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    if "--station" not in extra:
+        extra = (*extra, "--station", f"cli{uuid.uuid4().hex[:12]}")
     return subprocess.Popen(
         [
             sys.executable,
