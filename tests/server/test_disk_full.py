@@ -141,7 +141,12 @@ def test_a_full_recordings_disk_stops_the_program_and_fails_the_trial(
         assert "recordings disk is full" in t["reason"] and "program was stopped" in t["reason"]
         assert 0 < t["samples_played"] < t["n_samples"]
         assert "trial.failed" in _actions(live, tid)
-        assert _status(live)["controller"]["safety_state"] in ("IDLE", "OFF")
+        # the status is the monitor's view, refreshed every 0.1 s: it follows the stop soon after
+        _wait(
+            lambda: _status(live)["controller"]["safety_state"] in ("IDLE", "OFF"),
+            2.0,
+            "the status to show the stopped station",
+        )
         # what was recorded before the fault is there, without a gap
         rec = read_recording(
             live.services.settings.data_dir / "recordings" / s["id"] / f"{tid}.arrows"

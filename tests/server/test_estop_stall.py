@@ -131,7 +131,13 @@ def test_an_estop_during_a_controller_stall_stops_it_the_moment_it_runs_again(
             "the end of the trial",
         )
         assert t["status"] == "tripped" and t["faults"] == ["ESTOP"], t
-        st = live.status()
+        # the status is the monitor's view, refreshed every 0.1 s (the trial's end is read from
+        # the telemetry directly, so it may come first)
+        st = wait_for(
+            lambda: (x := live.status())["safety_state"] == "ESTOP" and x,
+            2.0,
+            "the status to show ESTOP",
+        )
         assert st["safety_state"] == "ESTOP" and st["heartbeat_withheld"], st
         assert st["estop_acknowledged"] is True and st["estop_latched_at"], st
         rows = _audit_rows(live, "controller.estop")
