@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
 """A whole LIMPACT session scripted against the REST API, as a researcher would write it.
 
-Logs in, creates a (pseudonymised) patient, opens a session, records the fit, completes the
-don checklist, creates a torque PRBS protocol for the elbow, validates it against the
-patient's fitted limits, dry-runs it on the patient's simulated arm, runs it on the station,
-follows its progress with a progress bar, exports the session as a BIDS-Motion bundle into
-``--out`` and prints the bundle's path as its last line.
+Waits until the console is ready (``GET /api/v1/health/ready``: the server up and its
+controller attached; at most ``--ready-timeout`` seconds, default 60), logs in, creates a
+(pseudonymised) patient, opens a session, records the fit, completes the don checklist, creates
+a torque PRBS protocol for the elbow, validates it against the patient's fitted limits,
+dry-runs it on the patient's simulated arm, runs it on the station, follows its progress with a
+progress bar, exports the session as a BIDS-Motion bundle into ``--out`` and prints the
+bundle's path as its last line.
 
 The account needs the clinician role (patients and exports are clinician business; clinicians
 may do what operators do). Usage::
@@ -14,8 +16,8 @@ may do what operators do). Usage::
         --username carl --password-file ~/.limpact-pw --out ./exports
 
 ``--base-url``, ``--username`` and the password also come from ``LIMPACT_URL``,
-``LIMPACT_USER`` and ``LIMPACT_PASSWORD``. Exit codes: 0 done, 1 the server refused a step
-(the reason is printed), 2 bad arguments.
+``LIMPACT_USER`` and ``LIMPACT_PASSWORD``. Exit codes: 0 done, 1 the server refused a step or
+was not ready in time (the reason is printed), 2 bad arguments.
 """
 
 from __future__ import annotations
@@ -98,6 +100,36 @@ class Console:
 
     def post(self, path: str, step: str, **kw: Any) -> Any:
         return self._check(self.http.post(path, **kw), step).json()
+
+
+def wait_ready(console: Console, timeout_s: float) -> None:
+    """Wait until the console answers ready, retrying while the server is not up yet (a script
+    started beside ``limpact serve``); :class:`StepFailedError` with the last reason after
+    ``timeout_s``."""
+    end = time.monotonic() + timeout_s
+    waiting = False
+    while True:
+        try:
+            r = console.http.get("/health/ready", timeout=2.0)
+        except httpx.TransportError as exc:
+            why = f"the server does not answer yet ({exc})"
+        else:
+            if r.status_code == 200:
+                if waiting:
+                    say(f"console ready (controller {r.json()['controller']})")
+                return
+            if r.status_code == 404:
+                raise StepFailedError(
+                    "GET /api/v1/health/ready answers 404: not a LIMPACT console at this URL, "
+                    "or an older one without a readiness route"
+                )
+            why = _detail(r)
+        if time.monotonic() >= end:
+            raise StepFailedError(f"the console was not ready within {timeout_s:g} s: {why}")
+        if not waiting:
+            say(f"waiting up to {timeout_s:g} s for the console to be ready: {why}")
+            waiting = True
+        time.sleep(0.25)
 
 
 def progress_bar(fraction: float, label: str, width: int = 30) -> None:
@@ -197,7 +229,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--username", default=os.environ.get("LIMPACT_USER"))
     ap.add_argument("--password-file", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=Path("."))
+    ap.add_argument(
+        "--ready-timeout",
+        type=float,
+        default=60.0,
+        metavar="SECONDS",
+        help="how long to wait for the console to be ready (default 60)",
+    )
     args = ap.parse_args(argv)
+    if not args.ready_timeout >= 0:  # also NaN
+        ap.error(f"--ready-timeout {args.ready_timeout} is not allowed: give 0 or more seconds")
     if not args.base_url or not args.username:
         ap.error("--base-url (or LIMPACT_URL) and --username (or LIMPACT_USER) are needed")
     if args.password_file is not None:
@@ -211,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("give --password-file or set LIMPACT_PASSWORD")
     console = Console(args.base_url)
     try:
+        wait_ready(console, args.ready_timeout)
         console.login(args.username, password)
         path = run(console, args.out)
     except StepFailedError as exc:

@@ -17,9 +17,11 @@ runs it directly.
 
 Every command honours ``--data-dir`` and ``LIMPACT_DATA_DIR`` (default ``./var``);
 ``LIMPACT_DATABASE_URL`` overrides where the database is. Bad arguments give one line naming the
-value and what is allowed, and exit code 2. ``audit verify`` exits 1 when the chain is broken,
-its tail was cut or rewritten behind an anchor, or an anchor line does not verify; with no anchor
-it warns on stderr (exit 0, or 1 with ``--require-anchor``).
+value and what is allowed, and exit code 2; so does ``serve`` on a port in use, before anything
+starts. ``serve`` prints one line on stdout once the console is ready (the readiness of
+``GET /api/v1/health/ready``), with the URL to open. ``audit verify`` exits 1 when the chain is
+broken, its tail was cut or rewritten behind an anchor, or an anchor line does not verify; with
+no anchor it warns on stderr (exit 0, or 1 with ``--require-anchor``).
 ``export`` and ``import`` print their progress on stderr and the result on stdout; a refused
 or failed one exits 2 with one line saying why (an import then has changed nothing).
 """
@@ -27,6 +29,7 @@ or failed one exits 2 with one line saying why (an import then has changed nothi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import getpass
 import logging
 import sys
@@ -39,6 +42,7 @@ if TYPE_CHECKING:
     from server.db.engine import Database
     from server.domain.anchor import Anchor
     from server.portable import Progress
+    from server.schemas.status import ReadinessPublic
     from server.services import AppServices
 
 __all__ = ["main"]
@@ -212,18 +216,57 @@ def _raise_open_file_limit() -> int:
     return int(soft)
 
 
-def _serve(args: argparse.Namespace) -> int:
-    import uvicorn
+def _check_address_free(host: str, port: int) -> None:
+    """Refuse a listening address that cannot be bound, before anything starts: uvicorn finds
+    it only after the migrations, the station lock and the controller's start, then exits 3.
+    The test bind sets SO_REUSEADDR as uvicorn does, so a port left in TIME_WAIT passes; the
+    address is free again at once (another program may still take it before uvicorn does)."""
+    import errno
+    import socket
 
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError as exc:
+            why = exc.strerror or str(exc)
+            if exc.errno == errno.EADDRINUSE:
+                raise ValueError(
+                    f"port {port} on {host} is in use ({why}); choose another with --port"
+                ) from None
+            raise ValueError(
+                f"cannot listen on {host} port {port} ({why}); allowed: an address of this "
+                "machine (--host) and a port you may bind (--port)"
+            ) from None
+
+
+def _ready_line(url: str, ready: ReadinessPublic) -> str:
+    """The line ``limpact serve`` prints once the console is ready."""
+    if ready.controller_pid is not None:
+        controller = f"controller pid {ready.controller_pid}"
+    else:
+        controller = "no controller configured"
+    return f"LIMPACT console ready: {url} (station {ready.station}, {controller})"
+
+
+def _serve(args: argparse.Namespace) -> int:
     from controller.link import check_station
     from server.core.config import Settings
-    from server.crud.users import bootstrap_admin
-    from server.http_protocol import CoalescingHttpToolsProtocol
-    from server.main import create_app, default_controller_command
 
     settings = _settings(args)
     assert isinstance(settings, Settings)
     check_station(settings.station)
+    # Before the app's imports (a few seconds), the migrations and the controller's start.
+    _check_address_free(settings.host, settings.port)
+
+    import uvicorn
+
+    from server.api.routes.health import readiness
+    from server.crud.users import bootstrap_admin
+    from server.http_protocol import CoalescingHttpToolsProtocol
+    from server.main import create_app, default_controller_command
+
     _raise_open_file_limit()
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -251,10 +294,30 @@ def _serve(args: argparse.Namespace) -> int:
         logging.getLogger("server").info(
             "no controller started (--no-controller); attaching if one appears"
         )
+    scheme = "https" if settings.tls_cert else "http"
+    host = f"[{settings.host}]" if ":" in settings.host else settings.host
+    url = f"{scheme}://{host}:{settings.port}/"
+
+    class _Server(uvicorn.Server):
+        """uvicorn's server, printing the ready line once: at the first tick (every 0.1 s, on
+        the event loop, once it listens) at which the console is ready."""
+
+        announced = False
+
+        async def on_tick(self, counter: int) -> bool:
+            if not self.announced:
+                ready = readiness(services)
+                if ready.status == "ready":
+                    self.announced = True
+                    # A closed stdout (`limpact serve | head -1` gone) must not stop the server.
+                    with contextlib.suppress(OSError):
+                        print(_ready_line(url, ready), flush=True)
+            return await super().on_tick(counter)
+
     # No access log: a line per request costs CPU at the load the API is built for; state
     # changes are in the audit trail.
     # Each response in one socket write (server/http_protocol.py).
-    uvicorn.run(
+    config = uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
@@ -266,7 +329,11 @@ def _serve(args: argparse.Namespace) -> int:
         ssl_certfile=str(settings.tls_cert) if settings.tls_cert else None,
         ssl_keyfile=str(settings.tls_key) if settings.tls_key else None,
     )
-    return 0
+    server = _Server(config)
+    # What uvicorn.run does with one worker, with this server.
+    with contextlib.suppress(KeyboardInterrupt):
+        server.run()
+    return 0 if server.started else 3
 
 
 def _open(args: argparse.Namespace) -> AppServices:

@@ -14,6 +14,7 @@ __all__ = [
     "DiskPublic",
     "EstopPublic",
     "HealthPublic",
+    "ReadinessPublic",
     "ReasonBody",
     "SafetyPublic",
     "ServerStatus",
@@ -175,7 +176,41 @@ class CommandResult(BaseModel):
 
 
 class HealthPublic(BaseModel):
-    """``GET /api/v1/health``: the server is ready to serve."""
+    """``GET /api/v1/health``: the server is up and its database answers (liveness)."""
 
     status: str
     version: str
+
+
+class ReadinessPublic(BaseModel):
+    """``GET /api/v1/health/ready``: whether the console is ready for a session (200) or not
+    yet (503), and what it waits for."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "status": "starting",
+                    "version": "0.1.0",
+                    "station": "default",
+                    "controller": "not attached",
+                    "controller_pid": 4242,
+                    "detail": "the controller process (pid 4242) runs but has not attached yet",
+                }
+            ]
+        }
+    )
+
+    #: ``ready``; ``starting`` while the controller process runs but is not attached and alive;
+    #: ``not ready`` when no controller process runs (it exited, or may not be started) or the
+    #: database does not answer.
+    status: str
+    version: str
+    station: str
+    #: ``attached`` (a live controller), ``none configured`` (``--no-controller``),
+    #: ``not attached``, ``not alive`` (attached, its loop not beating yet, or stalled) or
+    #: ``not running``.
+    controller: str
+    controller_pid: int | None = None
+    #: What readiness waits for, in a sentence (None when ready).
+    detail: str | None = None

@@ -3,8 +3,9 @@
 #
 # Used by .ci/run: starts the server (and so the 1 kHz controller on the sim backend) in a
 # temporary data directory on a free loopback port, makes a clinician account, runs the example
-# with the password in a file and the URL and user from the environment, and checks that the
-# last line it prints names a bundle that exists and is a zip with a MANIFEST.sha256.
+# right after the start (it waits for the console's readiness itself) with the password in a
+# file and the URL and user from the environment, and checks that the last line it prints names
+# a bundle that exists and is a zip with a MANIFEST.sha256.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=.venv/bin/python
@@ -25,23 +26,8 @@ $PY -m server serve --port "$PORT" --controller-command \
 SERVER=$!
 export LIMPACT_URL="http://127.0.0.1:$PORT"
 export LIMPACT_USER=researcher
-for _ in $(seq 1 150); do
-    if $PY -c "import httpx,sys; sys.exit(httpx.get('$LIMPACT_URL/api/v1/health').status_code != 200)" 2>/dev/null; then
-        break
-    fi
-    sleep 0.2
-done
-# the controller needs a moment after the server answers
-for _ in $(seq 1 150); do
-    if $PY - "$LIMPACT_URL" "$WORK/pw" <<'PYEOF' 2>/dev/null; then break; fi
-import sys, httpx
-base, pw = sys.argv[1], open(sys.argv[2]).read().strip()
-t = httpx.post(base + "/api/v1/auth/token", data={"username": "researcher", "password": pw}).json()
-s = httpx.get(base + "/api/v1/status", headers={"Authorization": "Bearer " + t["access_token"]})
-sys.exit(0 if s.json()["controller"]["alive"] else 1)
-PYEOF
-    sleep 0.2
-done
+# No wait here: the example waits for the console's readiness itself (GET /api/v1/health/ready,
+# the server up and its controller attached), which is what this checks too.
 OUT="$($PY examples/scripted_session.py --password-file "$WORK/pw" --out "$WORK/exports")" || {
     echo "scripted_session.py failed; server log:" >&2; tail -40 "$WORK/server.log" >&2; exit 1; }
 BUNDLE="$(printf '%s\n' "$OUT" | tail -n 1)"

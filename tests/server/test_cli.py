@@ -1,4 +1,5 @@
-"""``limpact serve|user|audit`` (through ``server.cli.main`` and as a real uvicorn process)."""
+"""``limpact serve|user|audit`` (through ``server.cli.main`` and as a real uvicorn process):
+the one-line refusals, the admin bootstrap, the busy port, readiness and the ready line."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -83,7 +85,9 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _serve(data: Path, port: int, *extra: str) -> subprocess.Popen[str]:
+def _serve(
+    data: Path, port: int, *extra: str, stderr: int = subprocess.DEVNULL
+) -> subprocess.Popen[str]:
     """``limpact serve`` on ``data``; on a station of its own unless ``extra`` names one (one
     server per station: a console or another test on 'default' would refuse it, exit 2)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -104,7 +108,7 @@ def _serve(data: Path, port: int, *extra: str) -> subprocess.Popen[str]:
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
+        stderr=stderr,
         text=True,
     )
 
@@ -142,6 +146,8 @@ def test_serve_bootstraps_an_admin_with_a_one_time_password_and_stops_on_sigterm
         assert httpx.get(f"{base}/api/v1/patients").status_code == 401
         me = httpx.get(f"{base}/api/v1/auth/me", headers={"Authorization": f"Bearer {token}"})
         assert me.json()["role"] == "admin"
+        ready = httpx.get(f"{base}/api/v1/health/ready")  # no controller to wait for
+        assert ready.status_code == 200 and ready.json()["controller"] == "none configured"
     finally:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal
@@ -153,6 +159,11 @@ def test_serve_bootstraps_an_admin_with_a_one_time_password_and_stops_on_sigterm
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=20)
     assert "one-time password" not in out
+    ready_lines = [line for line in out.splitlines() if line.startswith("LIMPACT console ready")]
+    assert len(ready_lines) == 1 and ready_lines[0].startswith(
+        f"LIMPACT console ready: {base}/ (station cli"
+    )
+    assert ready_lines[0].endswith(", no controller configured)")
     assert (tmp_path / "data" / "limpact.db").exists() and (
         tmp_path / "data" / "recordings"
     ).is_dir()
@@ -203,6 +214,78 @@ def test_serve_starts_supervises_and_stops_the_controller(tmp_path: Path) -> Non
         assert proc.wait(timeout=20) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal
     with pytest.raises(ProcessLookupError):
         os.kill(child, 0)
+
+
+def test_serve_refuses_a_busy_port_in_one_line_before_anything_starts(tmp_path: Path) -> None:
+    """Before, the migrations ran and the controller started and attached, and only then did
+    uvicorn fail ([Errno 98], exit 3)."""
+    data = tmp_path / "data"
+    with socket.socket() as other:  # another program listening on the port
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = int(other.getsockname()[1])
+        t0 = time.monotonic()
+        proc = _serve(data, port, stderr=subprocess.PIPE)
+        out, err = proc.communicate(timeout=60)
+        took = time.monotonic() - t0
+    assert proc.returncode == 2, (proc.returncode, err)
+    assert err.count("\n") == 1, err
+    assert f"port {port} on 127.0.0.1 is in use" in err and "choose another with --port" in err
+    assert out == ""
+    assert took < 10.0, took  # without the app's imports: ~0.5 s
+    assert not (data / "limpact.db").exists() and not data.exists()  # nothing started
+
+
+def test_readiness_answers_503_until_the_controller_is_attached_then_200_and_one_ready_line(
+    tmp_path: Path,
+) -> None:
+    """``/health`` answers while the real controller process is still starting (3-8 s);
+    ``/health/ready`` answers 503 until the station monitor is attached to it and its loop
+    beats, then 200, and ``limpact serve`` prints the ready line once, after the 503s."""
+    port, station = _free_port(), f"cli{uuid.uuid4().hex[:8]}"
+    base = f"http://127.0.0.1:{port}"
+    proc = _serve(tmp_path / "data", port, "--station", station)  # the real sim controller
+    assert proc.stdout is not None
+    lines: list[tuple[float, str]] = []
+    reader = threading.Thread(
+        target=lambda: lines.extend((time.monotonic(), line) for line in proc.stdout or ()),
+        daemon=True,
+    )
+    reader.start()
+    try:
+        _wait_health(base, proc, timeout_s=60.0)
+        last_503 = time.monotonic()
+        first = httpx.get(f"{base}/api/v1/health/ready", timeout=5.0)
+        assert first.status_code == 503, first.text
+        body = first.json()
+        assert body["status"] == "starting" and body["station"] == station
+        assert body["controller"] in ("not attached", "not alive") and body["detail"]
+        assert first.headers["retry-after"] == "1"
+        starting_pid = body["controller_pid"]
+        end = time.monotonic() + 90
+        while True:
+            assert proc.poll() is None, "the server exited"
+            asked = time.monotonic()
+            r = httpx.get(f"{base}/api/v1/health/ready", timeout=5.0)
+            if r.status_code == 200:
+                break
+            assert r.status_code == 503 and r.json()["status"] == "starting", r.text
+            last_503 = asked
+            assert asked < end, f"not ready in time: {r.text}"
+            time.sleep(0.1)
+        ready = r.json()
+        assert ready["status"] == "ready" and ready["controller"] == "attached"
+        assert ready["controller_pid"] == starting_pid and ready["detail"] is None
+        time.sleep(1.0)  # ten more ticks of the server: the line is not printed again
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) in (0, -signal.SIGTERM)
+        reader.join(timeout=5)
+    said = [(t, line.rstrip("\n")) for t, line in lines if "console ready" in line]
+    assert [line for _, line in said] == [
+        f"LIMPACT console ready: {base}/ (station {station}, controller pid {starting_pid})"
+    ]
+    assert said[0][0] > last_503  # not before the console was ready
 
 
 def test_serve_raises_its_open_file_limit_from_a_low_soft_limit() -> None:
