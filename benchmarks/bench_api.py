@@ -17,7 +17,7 @@ on both alike), ``--seconds`` of load in all (default 60) and as much idle:
   half as fast);
 - both: the controller's missed deadlines, from every sample of the station's telemetry ring
   (read directly through ``LinkClient`` and filed by tick), with the server's own rules
-  (server/station.py); the ratio load/idle with a bootstrap 95 % interval over the pairs;
+  (server/station/monitor.py); the ratio load/idle with a bootstrap 95 % interval over the pairs;
   what the guest kernel did to the controller's real-time thread (run delay, involuntary
   switches, interrupts on its CPU).
 
@@ -56,8 +56,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from controller.link import LinkClient, station_holder_pid  # noqa: E402
-from server.station import timing_of  # noqa: E402
+from controller.rt.link import LinkClient, station_holder_pid  # noqa: E402
+from server.station.monitor import timing_of  # noqa: E402
 from tests.server.live import FIT, PATIENT  # noqa: E402
 
 __all__ = ["main"]

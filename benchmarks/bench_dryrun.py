@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 
 from controller.anthropometry import patient_arm
-from controller.dryrun import dry_run
-from controller.protocol import Block, Protocol, compile_protocol
-from controller.safety import SafetyLimits
+from controller.control.safety import SafetyLimits
+from controller.protocols.dryrun import dry_run
+from controller.protocols.protocol import Block, Protocol, compile_protocol
 
 POSE = (0.35, 0.35, 0.0, 1.2)
 LIMITS = SafetyLimits(torque_limit_nm=(30.0, 30.0, 30.0, 30.0))

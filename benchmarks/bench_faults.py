@@ -65,8 +65,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from controller.link import LinkClient  # noqa: E402
-from server.recording import read_recording, sha256_file  # noqa: E402
+from controller.rt.link import LinkClient  # noqa: E402
+from server.trials.recording import read_recording, sha256_file  # noqa: E402
 from tests.server.faults import fill, stopped_after, tmpfs  # noqa: E402
 from tests.server.hostile import AgeSampler, controller_cpu, raw_request  # noqa: E402
 from tests.server.live import PATIENT, LiveServer, prbs_protocol, wait_for  # noqa: E402

@@ -27,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from controller.link import LinkClient  # noqa: E402
+from controller.rt.link import LinkClient  # noqa: E402
 from tests.server.hostile import HostileClients, controller_cpu, raw_request  # noqa: E402
 from tests.server.live import LiveServer, prbs_protocol, wait_for  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Benchmark of the shared-memory link (controller/link.py) between real processes.
+"""Benchmark of the shared-memory link (controller/rt/link.py) between real processes.
 
 A writer process (the controller's side) publishes ``--samples`` samples, at full speed
 (``--rate-hz 0``, the default) or paced at ``--rate-hz``. Two reader processes attach as the
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.link import ControllerLink, LinkClient
+from controller.rt.link import ControllerLink, LinkClient
 
 __all__ = ["main"]
 

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from controller.anthropometry import patient_arm
-from controller.protocol import Block, Protocol, compile_protocol
-from controller.runner import build_simulation
-from controller.station import CHANNELS
-from server.bids import ExportTrial, export_session
-from server.recording import TrialRecorder, read_recording
+from controller.control.station import CHANNELS
+from controller.protocols.protocol import Block, Protocol, compile_protocol
+from controller.sim.runner import build_simulation
+from server.exports.bids import ExportTrial, export_session
+from server.trials.recording import TrialRecorder, read_recording
 
 NAMES = tuple(n for n, _ in CHANNELS)
 

@@ -34,14 +34,14 @@ from typing import Any
 import numpy as np
 
 from controller.backend import ActuatorCommand, SensorFrame
-from controller.bench import default_design
 from controller.checks import check_int_range, check_range
+from controller.control.model import ExoModel
+from controller.control.tick import Controller, Mode
+from controller.design.bench import default_design
+from controller.design.experiments import TRACKING_START_RAD, tracking_reference
 from controller.device import DT_S, N_JOINTS
-from controller.experiments import TRACKING_START_RAD, tracking_reference
-from controller.model import ExoModel
-from controller.runner import build_simulation
-from controller.sim import SimBackend
-from controller.tick import Controller, Mode
+from controller.sim.runner import build_simulation
+from controller.sim.simulator import SimBackend
 
 __all__ = ["main"]
 

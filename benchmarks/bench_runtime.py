@@ -1,4 +1,4 @@
-"""Benchmark of the 1 kHz controller process (controller/runtime.py) under load.
+"""Benchmark of the 1 kHz controller process (controller/rt/runtime.py) under load.
 
 Starts ``limpact controller --station bench-<pid>`` (the simulated backend) as its own process,
 powers it on (IDLE: the whole control stack runs, gravity compensation), and for ``--seconds``
@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.link import CommandKind, LinkClient, segment_path
+from controller.rt.link import CommandKind, LinkClient, segment_path
 
 __all__ = ["main"]
 

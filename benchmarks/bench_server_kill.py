@@ -33,7 +33,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from server.recording import read_recording, sha256_file  # noqa: E402
+from server.trials.recording import read_recording, sha256_file  # noqa: E402
 from tests.server.live import LiveServer, stretch_protocol  # noqa: E402
 
 __all__ = ["main"]

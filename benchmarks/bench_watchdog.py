@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.link import CommandKind, LinkClient, segment_path
+from controller.rt.link import CommandKind, LinkClient, segment_path
 
 __all__ = ["main"]
 
@@ -49,7 +49,8 @@ CTX = mp.get_context("fork")  # the server child needs only the link; forking is
 MODES = ("kill -9", "SIGSTOP", "beats stopped")
 TARGET_SAFE_S = 0.120
 TARGET_NOTICE_S = 0.100
-# Enum values of controller.safety (SafetyState, Fault) and controller.tick.Mode: importing
+# Enum values of controller.control.safety (SafetyState, Fault) and controller.control.tick.Mode:
+# importing
 # those modules would load the whole control stack into this process for four numbers.
 OFF, IDLE, RUNNING, FAULT = 0, 1, 3, 4
 HEARTBEAT_LOST = 1 << 9

@@ -1,6 +1,7 @@
 """Masses, centres of mass and inertias of the arm that is strapped into the exoskeleton.
 
-The exoskeleton model (:mod:`controller.model`) can carry an arm: the rescue dummy the paper used
+The exoskeleton model (:mod:`controller.control.model`) can carry an arm: the rescue dummy the
+paper used
 for its loaded tracking experiments (Otten et al. 2015, Section V-C), or a patient's arm scaled
 from body mass and segment lengths with Winter's table (after Dempster). Both come out as an
 :class:`ArmLoad`, two rigid segments that are added to the exoskeleton's upper-arm and forearm

@@ -4,7 +4,8 @@ The tick never knows which backend it runs on (the ros2_control idea of state an
 interfaces): it reads a :class:`SensorFrame`, computes, and writes an :class:`ActuatorCommand`.
 Both are preallocated and filled in place so that the 1 kHz path allocates nothing.
 
-Backends: ``controller.sim.SimBackend`` (the simulated plant) and ``controller.daq.DaqBackend``
+Backends: ``controller.sim.simulator.SimBackend`` (the simulated plant) and
+``controller.hw.daq.DaqBackend``
 (NI hardware through ``nidaqmx``).
 """
 

@@ -28,7 +28,7 @@ import warnings
 from collections.abc import Sequence
 from typing import Any
 
-from controller.rt import PACING_METHODS  # standard library only: cheap at start-up
+from controller.rt.pacing import PACING_METHODS  # standard library only: cheap at start-up
 
 __all__ = ["main"]
 
@@ -185,7 +185,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from controller import experiments as ex
+    from controller.design import experiments as ex
 
     if args.command == "sim":
         if args.experiment == "tracking":
@@ -282,7 +282,7 @@ def _say(line: str) -> None:
 
 
 def _runtime_options(args: argparse.Namespace, station: str, **extra: Any) -> Any:
-    from controller.runtime import RuntimeOptions
+    from controller.rt.runtime import RuntimeOptions
 
     kwargs: dict[str, Any] = {"station": station, "realtime": not args.no_realtime, **extra}
     if args.pacing is not None:
@@ -315,9 +315,9 @@ def _timing_line(report: Any) -> str:
 
 def _start_controller(options: Any) -> Any:
     """ControllerProcess.create, with the refusals turned into one line and exit code 2."""
-    from controller.daq import DaqUnavailable
-    from controller.link import StationBusyError
-    from controller.runtime import ControllerProcess
+    from controller.hw.daq import DaqUnavailable
+    from controller.rt.link import StationBusyError
+    from controller.rt.runtime import ControllerProcess
 
     try:
         return ControllerProcess.create(options)
@@ -331,7 +331,7 @@ def _interrupt_start_up(signum: int, _frame: Any) -> None:
 
 
 def _run_controller(args: argparse.Namespace) -> int:
-    from controller.link import check_station  # light; the control stack is imported later
+    from controller.rt.link import check_station  # light; the control stack is imported later
 
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise ValueError(f"--seconds {args.seconds:g} is out of range; allowed > 0 s")
@@ -396,7 +396,7 @@ def _doctor_checks(report: Any) -> list[tuple[str, bool]]:
 
 
 def _run_doctor(args: argparse.Namespace) -> int:
-    from controller.link import CommandKind
+    from controller.rt.link import CommandKind
 
     seconds = args.seconds
     if not (math.isfinite(seconds) and 0 < seconds <= 3600):
@@ -457,7 +457,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return server_main(args_list)
     args = _build_parser().parse_args(args_list)
     warnings.filterwarnings("ignore", module="control")
-    from controller.experiments import ExperimentTrippedError
+    from controller.design.experiments import ExperimentTrippedError
 
     try:
         return _run(args)

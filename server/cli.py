@@ -12,7 +12,8 @@ runs it directly.
     limpact user list
     limpact audit verify [--anchor FILE] [--anchor-key-file FILE] [--anchor-from FILE.zip ...]
                          [--require-anchor]
-    limpact export --out FILE.zip [--patient CODE ...]   (server/portable.py, docs/export.md)
+    limpact export --out FILE.zip [--patient CODE ...]   (server/exports/portable.py,
+    docs/export.md)
     limpact import FILE.zip                               (into an empty installation)
 
 Every command honours ``--data-dir`` and ``LIMPACT_DATA_DIR`` (default ``./var``);
@@ -41,7 +42,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from server.db.engine import Database
     from server.domain.anchor import Anchor
-    from server.portable import Progress
+    from server.exports.portable import Progress
     from server.schemas.status import ReadinessPublic
     from server.services import AppServices
 
@@ -251,7 +252,7 @@ def _ready_line(url: str, ready: ReadinessPublic) -> str:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from controller.link import check_station
+    from controller.rt.link import check_station
     from server.core.config import Settings
 
     settings = _settings(args)
@@ -262,10 +263,10 @@ def _serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
+    from server.api.http_protocol import CoalescingHttpToolsProtocol
     from server.api.routes.health import readiness
+    from server.app import create_app, default_controller_command
     from server.crud.users import bootstrap_admin
-    from server.http_protocol import CoalescingHttpToolsProtocol
-    from server.main import create_app, default_controller_command
 
     _raise_open_file_limit()
     logging.basicConfig(
@@ -316,7 +317,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     # No access log: a line per request costs CPU at the load the API is built for; state
     # changes are in the audit trail.
-    # Each response in one socket write (server/http_protocol.py).
+    # Each response in one socket write (server/api/http_protocol.py).
     config = uvicorn.Config(
         app,
         host=settings.host,
@@ -337,8 +338,8 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _open(args: argparse.Namespace) -> AppServices:
+    from server.app import build_services
     from server.core.config import Settings
-    from server.main import build_services
 
     settings = _settings(args)
     assert isinstance(settings, Settings)
@@ -409,7 +410,7 @@ def _archive_anchor(path: Path) -> Anchor:
     import zipfile
 
     from server.domain.anchor import Anchor
-    from server.portable import MANIFEST_NAME, PortableError, read_manifest
+    from server.exports.portable import MANIFEST_NAME, PortableError, read_manifest
 
     where = f"--anchor-from {str(path)!r}"
     try:
@@ -487,7 +488,7 @@ def _audit(args: argparse.Namespace) -> int:
 
 
 class _ProgressPrinter:
-    """Prints :class:`server.portable.Progress` reports on stderr, at most a few a second
+    """Prints :class:`server.exports.portable.Progress` reports on stderr, at most a few a second
     (each step's first and last report always)."""
 
     def __init__(self, min_interval_s: float = 0.5) -> None:
@@ -535,7 +536,7 @@ def _open_data(args: argparse.Namespace) -> tuple[Path, Database, bytes]:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from server.portable import export_archive
+    from server.exports.portable import export_archive
 
     data_dir, db, key = _open_data(args)
     try:
@@ -571,7 +572,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _import(args: argparse.Namespace) -> int:
-    from server.portable import import_archive
+    from server.exports.portable import import_archive
 
     data_dir, db, key = _open_data(args)
     try:

@@ -20,7 +20,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 
-from controller.link import LinkClient, LinkError
+from controller.rt.link import LinkClient, LinkError
 from server.core.config import Settings
 from server.core.ratelimit import LoginThrottle, ThrottlePolicy
 from server.core.security import Passwords, TokenKeys
@@ -32,10 +32,10 @@ from server.db.models import AuditHead, ClinicalSession, SessionEvent, utcnow
 from server.domain import audit
 from server.domain.anchor import Anchor, AnchorWriter, anchor_key
 from server.domain.audit import audit_key
-from server.dryruns import DryRunCache, DryRunner
-from server.station import StationMonitor, take_station_lock
-from server.supervisor import ControllerSupervisor
-from server.trial_manager import TrialManager, recover
+from server.station.monitor import StationMonitor, take_station_lock
+from server.station.supervisor import ControllerSupervisor
+from server.trials.dryruns import DryRunCache, DryRunner
+from server.trials.manager import TrialManager, recover
 
 __all__ = [
     "AppServices",
@@ -239,7 +239,7 @@ def _take_server_lock(data_dir: Path) -> int:
 
 
 def _recover_trials(services: AppServices) -> None:
-    """Close the trials a server that died left running (see :func:`server.trial_manager.recover`).
+    """Close the trials a server that died left running (see :func:`server.trials.manager.recover`).
 
     If the controller outlived that server, its ring still holds what was played after the
     recording stops, which tells how many samples were lost."""
@@ -282,7 +282,7 @@ def build_services(
         # trials a dead predecessor left running (a CLI command beside it must not).
         services.server_lock = _take_server_lock(settings.data_dir)
         # And one server per station: a second one would beat, command and adopt the
-        # controller of a server that is alive (server/station.py, take_station_lock).
+        # controller of a server that is alive (server/station/monitor.py, take_station_lock).
         station_lock = take_station_lock(settings.station, settings.data_dir)
         _recover_trials(services)
         services.monitor = StationMonitor(settings.station, station_lock=station_lock)

@@ -30,7 +30,7 @@ from server.core.errors import (
     ProblemsError,
     UnavailableError,
 )
-from server.disk import is_disk_full
+from server.trials.disk import is_disk_full
 
 __all__ = ["install_error_handlers", "validation_detail"]
 

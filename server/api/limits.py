@@ -1,6 +1,7 @@
 """What a request body may be: its size, how long it may take to arrive, and what JSON it may hold.
 
-Nothing a client sends may starve the station monitor's heartbeat (server/station.py: a thread
+Nothing a client sends may starve the station monitor's heartbeat (server/station/monitor.py: a
+thread
 that beats every 20 ms; the controller trips ``HEARTBEAT_LOST`` after 100 ms). The thread needs
 the interpreter lock to beat, and ``json.loads`` holds it for the whole parse: ~25 ms per MiB
 of short keys, ~45 ms per MiB of empty arrays on this machine. So a body's parse cost is bounded

@@ -1,6 +1,6 @@
 """The routers of ``/api/v1``, one per entity, in the order the app includes them.
 
-The app includes each of them directly under ``/api/v1`` (server/main.py), not through a router
+The app includes each of them directly under ``/api/v1`` (server/app.py), not through a router
 of routers: FastAPI matches an included router lazily, level by level, on every request, and
 each level of nesting cost about 0.1 ms per request here. It tries the routers in this order and
 every route of a router before the next, so the routers polled most come first: the status (the

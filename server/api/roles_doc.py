@@ -77,8 +77,8 @@ def _main() -> int:
     import tempfile
     from pathlib import Path
 
+    from server.app import create_app
     from server.core.config import Settings
-    from server.main import create_app
 
     with tempfile.TemporaryDirectory() as d:
         app = create_app(Settings(data_dir=Path(d), database_url=None), monitor=False)

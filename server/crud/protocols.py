@@ -2,7 +2,7 @@
 
 A version that has been run (``locked``) is immutable: an edit of it stores version + 1 under
 the same name and leaves the run version as it was. Built-in protocols
-(:mod:`controller.library`) are stored at first start as version 1 of their names, marked
+(:mod:`controller.protocols.library`) are stored at first start as version 1 of their names, marked
 ``builtin``; they are locked from the start (edit them to make your own version).
 """
 
@@ -71,7 +71,7 @@ def _checked(body: ProtocolBody) -> Checked:
 
 
 def _duration(c: Checked) -> float:
-    from controller.protocol import compile_protocol
+    from controller.protocols.protocol import compile_protocol
 
     assert c.protocol is not None
     return compile_protocol(c.protocol).duration_s
@@ -218,7 +218,7 @@ def lock(protocol: Protocol) -> None:
 
 def seed_builtins(*, session: Session, key: bytes) -> int:
     """Store the built-in protocols that are not stored yet; return how many were added."""
-    from controller.library import builtin_protocols
+    from controller.protocols.library import builtin_protocols
 
     added = 0
     for protocol in builtin_protocols().values():

@@ -24,7 +24,8 @@ from Otten et al. 2015 or from ``controller.device`` / ``controller.anthropometr
 * **Joint limits**: the measured passive ROM intersected with the device ROM (Table I,
   ``controller.device.ROM_MIN_RAD``/``ROM_MAX_RAD``), minus a margin of 5 deg on each side
   (:data:`ROM_MARGIN_RAD`, a choice: the same width as the safety layer's soft wall), checked
-  with :class:`controller.safety.SafetyLimits`. Without a measured ROM the device ROM is used
+  with :class:`controller.control.safety.SafetyLimits`. Without a measured ROM the device ROM is
+  used
   (``rom_source = "device"``).
 """
 
@@ -38,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from controller.anthropometry import BODY_MASS_RANGE_KG, patient_arm
+from controller.control.safety import SafetyLimits
 from controller.device import (
     BRACE_SIZES_MM,
     ELBOW_ALIGNMENT_RANGE_M,
@@ -49,7 +51,6 @@ from controller.device import (
     ROM_MIN_RAD,
     UPPER_ARM_RANGE_M,
 )
-from controller.safety import SafetyLimits
 
 __all__ = [
     "BRACE_TOLERANCE_M",

@@ -1,9 +1,11 @@
 """Protocols between the wire (deg, deg/s) and the controller (SI), and a session's limits.
 
 * :func:`to_protocol` turns a :class:`~server.schemas.protocol.ProtocolBody` into a
-  :class:`controller.protocol.Protocol` and collects what cannot even be converted (a joint
+  :class:`controller.protocols.protocol.Protocol` and collects what cannot even be converted (a
+  joint
   that does not exist, an amplitude in the wrong unit for its block);
-* :func:`check` validates it (:func:`controller.protocol.validate`) against the device or a
+* :func:`check` validates it (:func:`controller.protocols.protocol.validate`) against the device or
+a
   patient's limits and reports every problem with the *wire* field path (``blocks.0.
   amplitude_deg``), the value as typed and the allowed range in the wire's units;
 * :func:`session_limits` / :func:`session_arm` give a session's safety limits (its fit's
@@ -18,8 +20,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from controller.anthropometry import ArmLoad, patient_arm
+from controller.control.safety import SafetyLimits
+from controller.control.tick import Mode
 from controller.device import JOINT_NAMES, N_JOINTS, joint_index
-from controller.protocol import (
+from controller.protocols.protocol import (
     POSITION_KINDS,
     TORQUE_KINDS,
     Block,
@@ -28,8 +32,6 @@ from controller.protocol import (
     protocol_mode,
     validate,
 )
-from controller.safety import SafetyLimits
-from controller.tick import Mode
 from server.schemas.protocol import BlockIn, ProtocolBody
 
 __all__ = [
@@ -235,7 +237,7 @@ def protocol_kind(protocol: Protocol) -> str:
 
 def protocol_duration_s(protocol: Protocol) -> float:
     """Duration of the compiled program (validation has passed)."""
-    from controller.protocol import compile_protocol
+    from controller.protocols.protocol import compile_protocol
 
     return compile_protocol(protocol).duration_s
 

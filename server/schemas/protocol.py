@@ -1,6 +1,6 @@
 """Perturbation protocols on the wire: blocks in the units people type (deg, deg/s, N m, s, Hz).
 
-The controller works in SI (:mod:`controller.protocol`); :mod:`server.domain.protocols`
+The controller works in SI (:mod:`controller.protocols.protocol`); :mod:`server.domain.protocols`
 converts. Field bounds here are only wide sanity bounds (a JSON type, no absurd sizes): the
 device's and the patient's limits are checked by the protocol validation, which reports every
 problem at once with its field path, value and allowed range (422).

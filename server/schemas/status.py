@@ -85,7 +85,7 @@ class DiskPublic(BaseModel):
     recordings_dir: str
     recordings_free_bytes: int | None
     low_water_bytes: int  # a running trial is stopped below this on either disk
-    outcome_reserve_held: bool  # the data disk's space kept for outcomes (server/disk.py)
+    outcome_reserve_held: bool  # the data disk's space kept for outcomes (server/trials/disk.py)
 
 
 class ServerStatus(BaseModel):

@@ -26,13 +26,13 @@ warnings.filterwarnings("ignore", message=".*httpx2.*")
 
 from fastapi.testclient import TestClient  # noqa: E402
 
+from server.app import create_app  # noqa: E402
 from server.core.config import Settings  # noqa: E402
 from server.crud import auth as auth_crud  # noqa: E402
 from server.crud import users as users_crud  # noqa: E402
 from server.db.engine import make_engine  # noqa: E402
 from server.db.migrate import upgrade  # noqa: E402
 from server.db.models import Base, User  # noqa: E402
-from server.main import create_app  # noqa: E402
 from server.services import AppServices  # noqa: E402
 
 PG_URL = os.environ.get("LIMPACT_TEST_POSTGRES_URL")

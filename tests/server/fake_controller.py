@@ -20,8 +20,8 @@ import time
 
 import numpy as np
 
-from controller.link import CommandKind, ControllerLink
-from controller.safety import Fault, SafetyState
+from controller.control.safety import Fault, SafetyState
+from controller.rt.link import CommandKind, ControllerLink
 
 __all__ = ["CHANNELS", "FakeController", "main"]
 

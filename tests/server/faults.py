@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.link import LinkClient
-from controller.safety import SafetyState
+from controller.control.safety import SafetyState
+from controller.rt.link import LinkClient
 
 __all__ = ["fill", "stopped_after", "tmpfs"]
 

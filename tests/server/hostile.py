@@ -53,7 +53,7 @@ _NAN_PROTOCOL = b'{"name": "x", "blocks": [{"kind": "rest", "duration_s": NaN}]}
 
 
 def controller_cpu() -> set[int]:
-    """The CPU the controller pins itself to (the last allowed one, controller/rt.py)."""
+    """The CPU the controller pins itself to (the last allowed one, controller/rt/pacing.py)."""
     return {max(os.sched_getaffinity(0))}
 
 

@@ -305,6 +305,6 @@ def _cpu_s(pid: int) -> float:
 
 
 def _holder(station: str) -> int | None:
-    from controller.link import station_holder_pid
+    from controller.rt.link import station_holder_pid
 
     return station_holder_pid(station)

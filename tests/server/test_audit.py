@@ -112,7 +112,7 @@ def test_cli_verify_exits_1_and_names_the_row(
     monkeypatch.delenv("LIMPACT_DATABASE_URL", raising=False)
     data = tmp_path / "data"
     settings = make_settings(data)
-    from server.main import build_services
+    from server.app import build_services
 
     services = build_services(settings, monitor=False)
     with services.db.reader() as s:  # the built-in protocols are audited at the first start

@@ -24,12 +24,12 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import text
 
+from server.app import create_app
 from server.cli import main as cli_main
 from server.core.config import Settings
 from server.db.engine import Database
 from server.domain import audit
 from server.domain.anchor import AnchorWriter, anchor_key, read_anchors
-from server.main import create_app
 from tests.server.conftest import Api, make_settings
 from tests.server.test_cli import _free_port, _serve, _wait_health
 

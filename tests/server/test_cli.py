@@ -17,7 +17,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from controller.library import builtin_protocols
+from controller.protocols.library import builtin_protocols
 from server.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.link import LinkClient
-from controller.safety import SafetyState
+from controller.control.safety import SafetyState
+from controller.rt.link import LinkClient
 from tests.server.live import LiveServer, prbs_protocol, wait_for
 
 STALL_S = 1.3

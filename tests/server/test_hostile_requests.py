@@ -18,7 +18,7 @@ from typing import Any
 import httpx
 import pytest
 
-from controller.link import LinkClient
+from controller.rt.link import LinkClient
 from tests.server.hostile import (
     AgeSampler,
     HostileClients,

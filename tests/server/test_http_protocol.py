@@ -16,7 +16,11 @@ import uvicorn
 from starlette.types import Receive, Scope, Send
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-from server.http_protocol import FLUSH_AT_BYTES, CoalescingHttpToolsProtocol, CoalescingTransport
+from server.api.http_protocol import (
+    FLUSH_AT_BYTES,
+    CoalescingHttpToolsProtocol,
+    CoalescingTransport,
+)
 
 BIG = 3 * FLUSH_AT_BYTES + 17
 CHUNK = 16 * 1024

@@ -16,8 +16,8 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
+from server.app import create_app
 from server.core.ratelimit import LoginThrottle, ThrottledError, ThrottlePolicy
-from server.main import create_app
 from tests.server.conftest import PASSWORD, Api, make_settings
 
 LOGIN = "/api/v1/auth/login"

@@ -21,7 +21,7 @@ from fastapi import Body, FastAPI, Form
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from server.main import create_app
+from server.app import create_app
 from tests.server.conftest import make_settings
 
 JSON = "application/json"

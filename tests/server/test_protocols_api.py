@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 from sqlalchemy import func, select
 
-from controller.library import builtin_protocols
+from controller.protocols.library import builtin_protocols
 from server.db.models import Protocol
 from tests.server.conftest import FIT, Api
 

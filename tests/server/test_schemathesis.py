@@ -20,8 +20,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
+from server.app import create_app
 from server.core.config import Settings
-from server.main import create_app
 from tests.server.conftest import FIT, PATIENT, Api
 from tests.server.hostile import check_malformed, malformed_bodies
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from controller.link import pid_alive
+from controller.rt.link import pid_alive
 from tests.server.live import LiveServer, ServerExitedError, prbs_protocol, wait_for
 
 

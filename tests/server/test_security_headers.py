@@ -18,7 +18,7 @@ from starlette.routing import Route
 
 from server.api.roles_doc import operations
 from server.api.security_headers import SecurityHeadersMiddleware
-from server.main import create_app
+from server.app import create_app
 from tests.server.conftest import PASSWORD, PATIENT, Api, make_settings
 
 

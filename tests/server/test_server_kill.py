@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from server.recording import read_recording, sha256_file
+from server.trials.recording import read_recording, sha256_file
 from tests.server.live import LiveServer, prbs_protocol, wait_for
 
 

@@ -9,10 +9,10 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from controller.link import CommandKind
+from controller.rt.link import CommandKind
+from server.app import create_app
 from server.core.config import Settings
 from server.domain.checklists import DON_TEMPLATE
-from server.main import create_app
 from tests.server.conftest import FIT, Api
 from tests.server.fake_controller import FakeController
 

@@ -19,15 +19,15 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from controller.link import LinkClient
+from controller.rt.link import LinkClient
+from server.app import create_app
 from server.core.config import Settings
 from server.db.models import Trial
 from server.domain.checklists import DON_TEMPLATE
-from server.main import create_app
-from server.recording import TrialRecorder, read_recording, sha256_file
 from server.services import default_controller_command
-from server.trial_manager import recover
-from server.trials import FOLLOW_GRACE_S
+from server.trials.manager import recover
+from server.trials.recording import TrialRecorder, read_recording, sha256_file
+from server.trials.runner import FOLLOW_GRACE_S
 from tests.server.conftest import FIT, Api
 from tests.server.test_protocols_api import PRBS
 

@@ -18,7 +18,6 @@ from server.crud import sessions as sessions_crud
 from server.crud.protocols import ProtocolInvalidError
 from server.db.models import ClinicalSession, Fit, Patient
 from server.domain.protocols import check, session_limits
-from server.dryruns import dry_run_for, report_public
 from server.schemas.protocol import (
     DryRunPublic,
     DryRunRequest,
@@ -27,6 +26,7 @@ from server.schemas.protocol import (
     ProtocolsPublic,
     ValidationPublic,
 )
+from server.trials.dryruns import dry_run_for, report_public
 
 __all__ = ["router"]
 
@@ -105,7 +105,7 @@ def validate_protocol(
     c = check(body, limits)  # type: ignore[arg-type]
     if not c.valid:
         raise ProtocolInvalidError(c.problems)
-    from controller.protocol import compile_protocol
+    from controller.protocols.protocol import compile_protocol
 
     assert c.protocol is not None
     return ValidationPublic(

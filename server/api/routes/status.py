@@ -4,7 +4,7 @@ The e-stop is for any logged-in user, is never rate-limited and never waits on a
 server: it is an ``async`` route whose login check reads the database inline (a reader never
 waits in WAL mode or on PostgreSQL) and whose command goes out on a thread kept for e-stops
 alone, so a full request thread pool cannot delay it. Every press does all it can, whatever
-the controller's state (:meth:`server.station.StationMonitor.estop`): the server's e-stop
+the controller's state (:meth:`server.station.monitor.StationMonitor.estop`): the server's e-stop
 latches and withholds the heartbeat until an operator resets, ESTOP is written into the
 station's mailbox if there is a segment (a stalled controller reads it at its first tick when
 it runs again), and the press is audited (``controller.estop``, written on a thread of its own;
@@ -26,7 +26,7 @@ from fastapi import HTTPException
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
-from controller.link import CommandKind, LinkError
+from controller.rt.link import CommandKind, LinkError
 from server import __version__
 from server.api.deps import (
     CurrentPrincipalNow,
@@ -52,7 +52,7 @@ from server.schemas.status import (
     TimingPublic,
 )
 from server.services import AppServices
-from server.station import EstopLatchedError, EstopResult, StationSnapshot
+from server.station.monitor import EstopLatchedError, EstopResult, StationSnapshot
 
 __all__ = ["controller_status", "router"]
 
@@ -80,8 +80,8 @@ def _timing(t: Any) -> TimingPublic | None:
 
 def disk_status(services: AppServices) -> DiskPublic:
     """Free space of the data and recordings directories (statvfs: microseconds)."""
-    from server.disk import LOW_WATER_BYTES, OutcomeReserve, free_bytes
-    from server.trial_manager import RECORDINGS_DIR
+    from server.trials.disk import LOW_WATER_BYTES, OutcomeReserve, free_bytes
+    from server.trials.manager import RECORDINGS_DIR
 
     data = services.settings.data_dir
     rec = data / RECORDINGS_DIR
@@ -365,7 +365,7 @@ def return_to_range(
 def restart_controller(
     body: ReasonBody, services: ServicesDep, session: SessionDep, user: OperatorUser
 ) -> CommandResult:
-    from server.supervisor import RestartRefusedError
+    from server.station.supervisor import RestartRefusedError
 
     sup = services.supervisor
     if sup is None:

@@ -18,7 +18,7 @@ from server.api.routing import api_router
 from server.core.errors import ConflictError, InvalidError, NotFoundError
 from server.crud import sessions as sessions_crud
 from server.db.models import Protocol, Trial, utcnow
-from server.exports import export_session_bundle
+from server.exports.bundle import export_session_bundle
 from server.schemas.trial import (
     DatabaseExportRequest,
     ExportRequest,
@@ -29,7 +29,7 @@ from server.schemas.trial import (
     TrialsPublic,
 )
 from server.services import AppServices
-from server.trial_manager import TrialManager, recorded_progress, trial_public
+from server.trials.manager import TrialManager, recorded_progress, trial_public
 
 __all__ = ["router"]
 
@@ -195,7 +195,7 @@ def export_database(
     services: ServicesDep,
     background: BackgroundTasks,
 ) -> FileResponse:
-    from server.portable import PortableError, export_archive
+    from server.exports.portable import PortableError, export_archive
 
     tmp = Path(tempfile.mkdtemp(prefix="limpact-dbexport-", dir=services.settings.data_dir))
     out = tmp / f"limpact-export-{utcnow().strftime('%Y%m%dT%H%M%SZ')}.zip"

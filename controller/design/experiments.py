@@ -1,0 +1,390 @@
+"""Experiments that reproduce the paper's results on the simulated LIMPACT (``limpact sim ...``).
+
+* :func:`tracking` - the four-cycloid tracking test of Fig. 13/14 and Table V;
+* :func:`torque_bandwidth` - PRBS torque identification on the locked motor, Table III / Fig. 12;
+* :func:`gravity` - the wrist-force test of Section V-D with and without gravity compensation;
+* :func:`cycloid` - the abstract's 1.3 rad cycloid at 6.5 rad/s.
+
+Each returns a plain dict (JSON-ready) with the paper's values alongside ours. Every figure is
+produced by the one controller (:class:`~controller.control.tick.Controller`) driving the simulated
+plant
+through the offline runner.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from controller import device
+from controller.checks import check_int_range, check_range
+from controller.control.model import (
+    CONTROLLER_MASS_ERROR,
+    GRAVITY_TEST_POSES_RAD,
+    ArmLoad,
+    ExoModel,
+    rescue_dummy_arm,
+    wrist_vertical_force,
+)
+from controller.control.torque_loop import design_margins
+from controller.design.bench import default_design, run_locked
+from controller.design.identify import FrequencyResponse, bandwidths, periodic_frf
+from controller.device import DT_S, JOINT_NAMES, MAX_TORQUE_NM, N_JOINTS
+from controller.protocols.protocol import MAX_PROTOCOL_VELOCITY_RAD_S
+from controller.protocols.signals import cycloid as cycloid_signal
+from controller.protocols.signals import cycloid_period_for_velocity, prbs
+from controller.sim.runner import build_simulation
+
+__all__ = [
+    "PAPER_TABLE_III",
+    "PAPER_TABLE_V",
+    "TRACKING_AMPLITUDES_RAD",
+    "TRACKING_PERIODS_S",
+    "TRACKING_START_RAD",
+    "ExperimentTrippedError",
+    "cycloid",
+    "gravity",
+    "torque_bandwidth",
+    "tracking",
+]
+
+# Table III: amplitude (N m) -> (-3 dB bandwidth, -90 deg bandwidth) in Hz.
+PAPER_TABLE_III = {
+    1.0: (54.0, 37.0),
+    5.0: (138.0, 74.0),
+    10.0: (124.0, 56.0),
+    15.0: (92.0, 56.0),
+    20.0: (84.0, 54.0),
+}
+PAPER_DESIGN = {"phase_margin_deg": 114.0, "gain_margin_db": None, "bandwidth_hz": 56.0}
+
+# Table V, tracking error (mrad) per joint: profile -> (Sim, Exp., Exp. D.).
+PAPER_TABLE_V: dict[str, dict[str, list[float | None]]] = {
+    "slow": {
+        "tracking_error_mrad_sim": [22, 10, 3, 3],
+        "tracking_error_mrad_exp": [50, 20, 20, 14],
+        "tracking_error_mrad_exp_dummy": [68, 58, 18, 28],
+        "overshoot_pct_exp": [-3, -2, -1, 1],
+        "static_error_mrad_exp": [46, 15, 12, 12],
+        "coupling_error_mrad_exp": [23, 15, 8, 6],
+    },
+    "fast": {
+        "tracking_error_mrad_sim": [33, 56, 20, 22],
+        "tracking_error_mrad_exp": [77, 89, 69, 96],
+        "tracking_error_mrad_exp_dummy": [109, 131, 70, 87],
+        "overshoot_pct_exp": [-10, 5, 3, 4],
+        "static_error_mrad_exp": [None, None, 11, 12],
+        "coupling_error_mrad_exp": [64, 43, 43, 9],
+    },
+}
+
+# Table IV ramp periods (s) of the cycloids, per joint.
+TRACKING_PERIODS_S = {"slow": (1.0, 1.0, 1.0, 1.0), "fast": (0.75, 0.5, 0.4, 0.25)}
+# Start pose and cycloid amplitudes of the tracking test (choice: large movements that show
+# the working area, as in Fig. 14, all inside Table I's ROM).
+TRACKING_START_RAD = np.deg2rad(np.array([20.0, 20.0, -35.0, 80.0]))
+TRACKING_AMPLITUDES_RAD = np.deg2rad(np.array([50.0, 25.0, 70.0, 20.0]))
+TRACKING_HOLD_S = 2.0
+SETTLING_BAND_RAD = 0.002
+
+
+class ExperimentTrippedError(RuntimeError):
+    """The safety layer stopped an experiment; the message is its account of the trip."""
+
+
+def _load(name: str, upper_arm_m: float, forearm_m: float) -> ArmLoad | None:
+    if name == "none":
+        return None
+    if name == "dummy":
+        return rescue_dummy_arm(upper_arm_m, forearm_m)
+    raise ValueError(f"load {name!r} is unknown; allowed: none, dummy")
+
+
+def _settling_time_ms(err: np.ndarray, final: float) -> float | None:
+    """Time after which |err - final| stays below the 2 mrad band; None if it never does."""
+    outside = np.nonzero(np.abs(err - final) >= SETTLING_BAND_RAD)[0]
+    if outside.size == 0:
+        return 0.0
+    last = int(outside[-1])
+    if last >= err.size - 50:  # still outside at the end of the hold: never settled
+        return None
+    return (last + 1) * DT_S * 1000.0
+
+
+def tracking_reference(profile: str) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, int]]]:
+    """Reference of the four-cycloid test: (ref_q (n,4), ref_qd (n,4), phases).
+
+    Each joint in turn moves through its cycloid and is then held for 2 s; ``phases`` lists
+    ``(joint, start_tick, end_of_ramp_tick)`` per phase, the phase ending where the next starts.
+    """
+    if profile not in TRACKING_PERIODS_S:
+        raise ValueError(f"profile {profile!r} is unknown; allowed: slow, fast")
+    periods = TRACKING_PERIODS_S[profile]
+    lead_in = 500
+    hold_n = round(TRACKING_HOLD_S / DT_S)
+    total = lead_in + sum(round(T / DT_S) + 1 + hold_n for T in periods)
+    ref_q = np.tile(TRACKING_START_RAD, (total, 1))
+    ref_qd = np.zeros((total, N_JOINTS))
+    phases: list[tuple[int, int, int]] = []
+    i = lead_in
+    for j in range(N_JOINTS):
+        pos, vel = cycloid_signal(float(TRACKING_AMPLITUDES_RAD[j]), periods[j])
+        n = pos.size
+        ref_q[i : i + n, j] = TRACKING_START_RAD[j] + pos
+        ref_q[i + n :, j] = TRACKING_START_RAD[j] + TRACKING_AMPLITUDES_RAD[j]
+        ref_qd[i : i + n, j] = vel
+        phases.append((j, i, i + n))
+        i += n + hold_n
+    return ref_q, ref_qd, phases
+
+
+def tracking(
+    profile: str = "slow",
+    load: str = "none",
+    *,
+    upper_arm_m: float = 0.30,
+    forearm_m: float = 0.22,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The tracking experiment of Section V-B/C with the metrics of Table V."""
+    arm = _load(load, upper_arm_m, forearm_m)
+    ref_q, ref_qd, phases = tracking_reference(profile)
+    sim = build_simulation(
+        upper_arm_m=upper_arm_m,
+        forearm_m=forearm_m,
+        load=arm,
+        q0_rad=TRACKING_START_RAD,
+        seed=seed,
+    )
+    log = sim.run_program(ref_q, ref_qd)
+    err = log.ref_q_rad - log.q_rad
+    bounds = [p[1] for p in phases] + [ref_q.shape[0]]
+    column = "tracking_error_mrad_exp_dummy" if load == "dummy" else "tracking_error_mrad_exp"
+    paper = PAPER_TABLE_V[profile]
+    joints = []
+    for k, (j, start, ramp_end) in enumerate(phases):
+        end = bounds[k + 1]
+        e = err[start:end, j]
+        h = float(TRACKING_AMPLITUDES_RAD[j])
+        target = TRACKING_START_RAD[j] + h
+        hold = log.q_rad[ramp_end:end, j]
+        overshoot = 100.0 * float(np.max(np.sign(h) * (hold - target))) / abs(h)
+        final = float(np.mean(err[end - 200 : end, j]))
+        settling = _settling_time_ms(err[ramp_end:end, j], final)
+        coupling = 0.0
+        coupling_from = None
+        for kk, (jj, s2, _) in enumerate(phases):
+            if jj == j:
+                continue
+            e2 = err[s2 : bounds[kk + 1], j]
+            c = float(np.max(np.abs(e2 - e2[0])))
+            if c > coupling:
+                coupling, coupling_from = c, jj + 1
+        joints.append(
+            {
+                "joint": j + 1,
+                "tracking_error_mrad": 1000.0 * float(np.max(np.abs(e))),
+                "overshoot_pct": overshoot,
+                "static_error_mrad": 1000.0 * abs(final),
+                "settling_time_ms": settling,
+                "coupling_error_mrad": 1000.0 * coupling,
+                "coupling_from_joint": coupling_from,
+                "paper_tracking_error_mrad_sim": paper["tracking_error_mrad_sim"][j],
+                "paper_tracking_error_mrad_exp": paper[column][j],
+            }
+        )
+    stable = bool(
+        not sim.station.tripped
+        and log.ticks.size == ref_q.shape[0] + 1
+        and np.all(np.isfinite(log.q_rad))
+        and np.max(np.abs(err)) < 0.5
+    )
+    return {
+        "profile": profile,
+        "load": load,
+        "amplitudes_deg": np.rad2deg(TRACKING_AMPLITUDES_RAD).round(1).tolist(),
+        "start_deg": np.rad2deg(TRACKING_START_RAD).round(1).tolist(),
+        "periods_s": list(TRACKING_PERIODS_S[profile]),
+        "joints": joints,
+        "stable": stable,
+        "safety": sim.station.describe_faults(),
+        "realtime_factor": log.realtime_factor,
+    }
+
+
+def torque_bandwidth(
+    amplitudes_nm: list[float] | tuple[float, ...] = (1.0, 5.0, 10.0, 15.0, 20.0),
+    *,
+    nbits: int = 14,
+    repetitions: int = 5,
+    seed: int = 0,
+) -> tuple[dict[str, Any], dict[float, FrequencyResponse]]:
+    """PRBS torque identification of the controlled motor with its output locked (Fig. 11).
+
+    Per amplitude: one period to let transients die out, then ``repetitions`` periods averaged
+    into the H1 estimate and coherence; the -3 dB and -90 deg bandwidths (Section V-A) are read
+    from the response smoothed over 5 lines.
+    """
+    if not amplitudes_nm:
+        raise ValueError("give at least one amplitude")
+    for a in amplitudes_nm:
+        check_range("amplitude", a, 0.0, MAX_TORQUE_NM, "Nm", lo_open=True)
+    check_int_range("bits", nbits, 6, 16)
+    check_int_range("repetitions", repetitions, 2, 20)
+    design = default_design()
+    n = 2**nbits - 1
+    rows = []
+    frfs: dict[float, FrequencyResponse] = {}
+    for a in amplitudes_nm:
+        ref = prbs(nbits, float(a), periods=repetitions + 1)
+        tau = run_locked(ref, design, seed=seed)
+        frf = periodic_frf(ref, tau[:, 0], n, DT_S, skip_periods=1)
+        frfs[float(a)] = frf
+        bw = bandwidths(frf)
+        paper = PAPER_TABLE_III.get(float(a))
+        rows.append(
+            {
+                "amplitude_nm": float(a),
+                "bandwidth_3db_hz": bw["bandwidth_3db_hz"],
+                "bandwidth_90deg_hz": bw["bandwidth_90deg_hz"],
+                "mean_coherence_2_100hz": float(
+                    np.mean(frf.coherence[(frf.freqs_hz >= 2) & (frf.freqs_hz <= 100)])
+                ),
+                "paper_bandwidth_3db_hz": paper[0] if paper else None,
+                "paper_bandwidth_90deg_hz": paper[1] if paper else None,
+            }
+        )
+    margins = design_margins(design)
+    result = {
+        "amplitudes": rows,
+        "design": {
+            "phase_margin_deg": margins["phase_margin_deg"],
+            "gain_margin_db": margins["gain_margin_db"],
+            "bandwidth_hz": margins["bandwidth_hz"],
+            "crossover_hz": margins["crossover_hz"],
+            "paper": PAPER_DESIGN,
+            "note": "gain_margin_db null means infinite (the loop phase never reaches -180 deg)",
+        },
+        "prbs": {"bits": nbits, "repetitions": repetitions, "band_hz": [1.0 / (n * DT_S), 500.0]},
+    }
+    return result, frfs
+
+
+def plot_bandwidth(frfs: dict[float, FrequencyResponse], path: str) -> None:
+    """Gain, phase and coherence per amplitude, like Fig. 12 of the paper."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+    for amp, raw in frfs.items():
+        frf = raw.log_smoothed(40)
+        (line,) = axes[0].semilogx(frf.freqs_hz, frf.gain_db, label=f"{amp:g} Nm")
+        axes[1].semilogx(frf.freqs_hz, frf.phase_deg, color=line.get_color())
+        axes[2].semilogx(frf.freqs_hz, frf.coherence, color=line.get_color())
+    axes[0].axhline(-3, color="grey", lw=0.8, ls="--")
+    axes[1].axhline(-90, color="grey", lw=0.8, ls="--")
+    axes[1].set_ylim(-400, 45)
+    axes[0].set_ylabel("gain [dB]")
+    axes[1].set_ylabel("phase [deg]")
+    axes[2].set_ylabel("coherence [-]")
+    axes[2].set_xlabel("frequency [Hz]")
+    axes[0].legend(loc="lower left", fontsize=8)
+    axes[0].set_title("Locked motor: reference torque -> measured torque (PRBS)")
+    for ax in axes:
+        ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def gravity(*, upper_arm_m: float = 0.30, forearm_m: float = 0.22, seed: int = 0) -> dict[str, Any]:
+    """Wrist force over the test poses without and with model-based gravity compensation.
+
+    The wrist is held (all joints locked) while the controller runs: without compensation it
+    asks for zero torque, with compensation it runs zero-impedance mode on a model whose masses
+    are off by CONTROLLER_MASS_ERROR. The force is what balances the true gravity torques
+    minus the spring torques the motors actually deliver, averaged over 0.2 s after 0.4 s.
+    """
+    plant = ExoModel(upper_arm_m, forearm_m)
+    out: dict[str, Any] = {}
+    for label in ("without", "with"):
+        forces = []
+        for q in GRAVITY_TEST_POSES_RAD:
+            sim = build_simulation(
+                upper_arm_m=upper_arm_m,
+                forearm_m=forearm_m,
+                q0_rad=q,
+                controller_mass_scale=CONTROLLER_MASS_ERROR,
+                seed=seed,
+            )
+            # Powered on, the station is in zero-impedance mode (IDLE): it asks for G_r(q);
+            # without compensation that is zero torque.
+            sim.controller.gravity_compensation = label == "with"
+            sim.backend.lock(True)
+            log = sim.run(600)
+            tau = np.mean(log.tau_meas_nm[400:], axis=0)
+            residual = plant.gravity(q) - tau
+            forces.append(wrist_vertical_force(plant, q, residual))
+        f = np.asarray(forces)
+        out[label] = {
+            "mean_n": float(f.mean()),
+            "std_n": float(f.std(ddof=1)),
+            "per_pose_n": f.round(2).tolist(),
+        }
+    out["paper"] = {
+        "without": {"mean_n": 45.0, "std_n": 6.0},
+        "with": {"mean_n": 1.0, "std_n": 8.0},
+    }
+    out["controller_mass_error"] = CONTROLLER_MASS_ERROR
+    out["poses_deg"] = np.rad2deg(GRAVITY_TEST_POSES_RAD).round(1).tolist()
+    return out
+
+
+def cycloid(
+    joint: int | str = 4,
+    amplitude_rad: float = 1.3,
+    max_velocity_rad_s: float = 6.5,
+    *,
+    load: str = "none",
+    seed: int = 0,
+) -> dict[str, Any]:
+    """One joint through a cycloid of the given amplitude and peak velocity (the abstract)."""
+    j = device.joint_index(joint)
+    span = float(device.ROM_MAX_RAD[j] - device.ROM_MIN_RAD[j])
+    margin = math.radians(5.0)
+    check_range("amplitude", abs(amplitude_rad), 0.0, span - 2 * margin, "rad", lo_open=True)
+    check_range(
+        "max-velocity", max_velocity_rad_s, 0.0, MAX_PROTOCOL_VELOCITY_RAD_S, "rad/s", lo_open=True
+    )
+    period = cycloid_period_for_velocity(abs(amplitude_rad), max_velocity_rad_s, dt_s=DT_S)
+    centre = 0.5 * float(device.ROM_MAX_RAD[j] + device.ROM_MIN_RAD[j])
+    start = TRACKING_START_RAD.copy()
+    start[j] = centre - 0.5 * amplitude_rad
+    pos, vel = cycloid_signal(float(amplitude_rad), period)
+    lead, tail = 300, 700
+    n = lead + pos.size + tail
+    ref_q = np.tile(start, (n, 1))
+    ref_qd = np.zeros((n, N_JOINTS))
+    ref_q[lead : lead + pos.size, j] += pos
+    ref_q[lead + pos.size :, j] += amplitude_rad
+    ref_qd[lead : lead + pos.size, j] = vel
+    sim = build_simulation(load=_load(load, 0.30, 0.22), q0_rad=start, seed=seed)
+    log = sim.run_program(ref_q, ref_qd)
+    if sim.station.tripped:
+        raise ExperimentTrippedError(sim.station.describe_faults())
+    e = np.abs(ref_q[lead:, j] - log.q_rad[lead:n, j])
+    return {
+        "joint": j + 1,
+        "joint_name": JOINT_NAMES[j],
+        "amplitude_rad": float(amplitude_rad),
+        "max_velocity_rad_s": float(max_velocity_rad_s),
+        "period_s": period,
+        "max_tracking_error_mrad": 1000.0 * float(e.max()),
+        "max_tracking_error_pct": 100.0 * float(e.max()) / abs(amplitude_rad),
+        "peak_measured_velocity_rad_s": float(np.max(np.abs(log.qd_rad_s[:, j]))),
+        "paper_max_tracking_error_pct": 7.0,
+    }

@@ -1,0 +1,253 @@
+"""Tests of the simulated hydraulic series-elastic motors (controller.sim.hydraulics).
+
+Each test drives :class:`HydraulicMotors` tick by tick and checks one physical property of the
+plant: the spring law, the hose transport delay, valve saturation, the square-root orifice law,
+no flow without power, and stick-slip of the motor.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller import device
+from controller.device import DT_S, N_JOINTS
+from controller.sim.hydraulics import HydraulicMotors, HydraulicParams, second_order_zoh
+
+ZERO = np.zeros(N_JOINTS)
+
+
+def _hold_spool(motors: HydraulicMotors, opening: np.ndarray) -> np.ndarray:
+    """Put the spool at rest at ``opening`` and return the command (V) that keeps it there."""
+    motors.spool[:] = opening
+    motors.spool_rate[:] = 0.0
+    return opening * motors.p.valve_full_scale_v
+
+
+def _ramp_joint_and_hold(
+    motors: HydraulicMotors, q_final: np.ndarray, ramp_ticks: int, hold_ticks: int
+) -> np.ndarray:
+    """Move the link side of the springs to ``q_final`` (valve closed), then hold it.
+
+    The link moves at constant speed (its velocity is passed to the plant, as the simulator
+    does), so the spring passes a torque ``K_s (theta_m - q)`` to the motor. Returns the motor
+    angles of every tick, shape (ramp_ticks + hold_ticks, 4).
+    """
+    angles = np.empty((ramp_ticks + hold_ticks, N_JOINTS))
+    speed = q_final / (ramp_ticks * DT_S)
+    for i in range(ramp_ticks):
+        motors.step(ZERO, q_final * (i + 1) / ramp_ticks, speed)
+        angles[i] = motors.motor_angle_rad
+    for i in range(hold_ticks):
+        motors.step(ZERO, q_final, ZERO)
+        angles[ramp_ticks + i] = motors.motor_angle_rad
+    return angles
+
+
+# ------------------------------------------------------------------------------ spring law
+
+
+def test_second_order_zoh_has_unit_static_gain() -> None:
+    a, b = second_order_zoh(300.0, 0.7, DT_S)
+    x = np.zeros(2)
+    for _ in range(2000):
+        x = a @ x + b * 1.0
+    assert x[0] == pytest.approx(1.0, abs=1e-9)
+    assert x[1] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_spring_torque_is_stiffness_times_deflection_while_the_link_moves() -> None:
+    motors = HydraulicMotors()
+    amplitude = np.array([0.10, -0.20, 0.30, 0.05])
+    for k in range(300):
+        t = k * DT_S
+        q = amplitude * math.sin(2 * math.pi * 3.0 * t)
+        qd = amplitude * 2 * math.pi * 3.0 * math.cos(2 * math.pi * 3.0 * t)
+        cmd = 0.2 * math.sin(2 * math.pi * 7.0 * t) * np.array([1.0, -1.0, 0.7, 0.4])
+        tau = motors.step(cmd, q, qd)
+        expected = device.SPRING_STIFFNESS_NM_PER_RAD * (motors.motor_angle_rad - q)
+        np.testing.assert_allclose(tau, expected, rtol=1e-12, atol=1e-12)
+    assert np.all(np.abs(tau) > 0.1)
+
+
+def test_steady_spring_torque_is_stiffness_times_deflection() -> None:
+    # Without leakage a closed valve holds the oil, so the torque settles to a steady value.
+    motors = HydraulicMotors(HydraulicParams(leakage_m3_s_per_pa=0.0))
+    q_link = np.array([0.10, -0.20, 0.30, 0.05])
+    motors.reset(q_link)
+    # wind the springs up with the valve open, then close it and let everything settle
+    for k in range(100):
+        cmd = 0.05 * math.sin(2 * math.pi * 5.0 * k * DT_S) * np.array([1.0, -1.0, 0.7, 0.4])
+        motors.step(cmd, q_link, ZERO)
+    history = np.array([motors.step(ZERO, q_link, ZERO).copy() for _ in range(400)])
+    last = history[-100:]
+    np.testing.assert_allclose(last, np.broadcast_to(last[-1], last.shape), rtol=0, atol=1e-12)
+    deflection = motors.motor_angle_rad - q_link
+    expected = device.SPRING_STIFFNESS_NM_PER_RAD * deflection
+    np.testing.assert_allclose(last[-1], expected, rtol=1e-12, atol=1e-12)
+    # the springs really carry a torque (the test is not 0 == 0) ...
+    assert np.all(np.abs(last[-1]) > 0.5)
+    # ... which the oil pressure balances, up to the motor's breakaway friction
+    oil_torque = motors.p.displacement_m3_per_rad * motors.load_pressure_pa
+    assert np.all(np.abs(oil_torque - last[-1]) <= motors.p.breakaway_friction_nm)
+
+
+# ------------------------------------------------------------------------------ hose delay
+
+
+@pytest.mark.parametrize("hose_delay_s", [0.001, 0.004, 0.012])
+def test_hose_transport_delay_is_measured_from_a_valve_step(hose_delay_s: float) -> None:
+    motors = HydraulicMotors(HydraulicParams(hose_delay_s=hose_delay_s))
+    n = 60
+    valve_flow = np.empty(n)
+    motor_flow = np.empty(n)
+    for i in range(n):
+        motors.step(np.full(N_JOINTS, 0.3), ZERO, ZERO)
+        valve_flow[i] = motors.valve_flow_m3_s[0]
+        motor_flow[i] = motors.hose_flow[0]
+    threshold = 0.01 * float(np.max(np.abs(valve_flow)))
+    first_valve = int(np.argmax(np.abs(valve_flow) > threshold))
+    first_motor = int(np.argmax(np.abs(motor_flow) > threshold))
+    assert abs(valve_flow[first_valve]) > threshold  # the valve responded at all
+    measured_s = (first_motor - first_valve) * DT_S
+    assert measured_s == pytest.approx(hose_delay_s, abs=DT_S)
+
+
+# ------------------------------------------------------------------------------- the valve
+
+
+def test_valve_flow_is_bounded_at_full_stroke_and_full_scale_voltage() -> None:
+    p = HydraulicParams()
+
+    def run(command_v: float) -> tuple[np.ndarray, np.ndarray]:
+        motors = HydraulicMotors(p)
+        flows = np.empty((50, N_JOINTS))
+        spools = np.empty((50, N_JOINTS))
+        for i in range(50):
+            motors.load_pressure_pa[:] = 0.0  # full supply pressure across the valve
+            motors.step(np.full(N_JOINTS, command_v), ZERO, ZERO)
+            flows[i] = motors.valve_flow_m3_s
+            spools[i] = motors.spool
+        return flows, spools
+
+    full_flow, full_spool = run(p.valve_full_scale_v)
+    assert np.max(np.abs(full_spool)) <= 1.0
+    assert np.max(full_flow) <= p.valve_max_flow_m3_s * (1 + 1e-12)
+    # at full stroke the valve delivers exactly its rated flow
+    np.testing.assert_allclose(full_flow[-1], p.valve_max_flow_m3_s, rtol=1e-9)
+    # half the voltage gives about half the flow: the bound is not reached below full scale
+    half_flow, _ = run(0.5 * p.valve_full_scale_v)
+    np.testing.assert_allclose(half_flow[-1], 0.5 * p.valve_max_flow_m3_s, rtol=1e-3)
+    # beyond the full-scale voltage nothing changes, in either direction
+    for factor in (1.5, 7.0):
+        flow, spool = run(factor * p.valve_full_scale_v)
+        np.testing.assert_array_equal(flow, full_flow)
+        np.testing.assert_array_equal(spool, full_spool)
+    neg_flow, _ = run(-p.valve_full_scale_v)
+    np.testing.assert_array_equal(run(-3.0 * p.valve_full_scale_v)[0], neg_flow)
+    np.testing.assert_allclose(neg_flow[-1], -p.valve_max_flow_m3_s, rtol=1e-9)
+
+
+@pytest.mark.parametrize("opening", [0.5, -0.5, 0.9])
+def test_valve_flow_follows_the_square_root_of_the_pressure_drop(opening: float) -> None:
+    p = HydraulicParams()
+    ps = p.supply_pressure_pa
+    motors = HydraulicMotors(p)
+    cmd = _hold_spool(motors, np.full(N_JOINTS, opening))
+    load = np.array([0.0, 0.25, 0.5, 0.75]) * ps * math.copysign(1.0, opening)
+    motors.load_pressure_pa[:] = load
+    motors.step(cmd, ZERO, ZERO)
+    flow = motors.valve_flow_m3_s.copy()
+    np.testing.assert_allclose(motors.spool, opening, rtol=1e-12)
+    # the drop across the metering edge: supply minus load pressure in the flow direction
+    drop = ps - np.abs(load)
+    expected = p.valve_max_flow_m3_s * opening * np.sqrt(drop / ps)
+    np.testing.assert_allclose(flow, expected, rtol=1e-9)
+    # compared two by two: the flow ratio is the square root of the drop ratio, not linear
+    assert flow[3] / flow[0] == pytest.approx(0.5, rel=1e-9)
+    assert flow[2] / flow[1] == pytest.approx(math.sqrt(0.5 / 0.75), rel=1e-9)
+
+
+def test_no_flow_and_no_motion_with_power_off() -> None:
+    motors = HydraulicMotors()
+    motors.powered = False
+    theta0 = motors.motor_angle_rad.copy()
+    for _ in range(200):
+        motors.step(np.array([1.0, -1.0, 5.0, -5.0]), ZERO, ZERO)
+        assert np.all(motors.valve_flow_m3_s == 0.0)
+        assert np.all(motors.hose_flow == 0.0)
+    np.testing.assert_array_equal(motors.motor_angle_rad, theta0)
+    np.testing.assert_array_equal(motors.spring_torque_nm, ZERO)
+    # the pump keeps its pressure; with no load both chambers sit at half of it
+    pa, pb = motors.chamber_pressures_pa
+    np.testing.assert_allclose(pa, 0.5 * motors.supply_pressure_pa)
+    np.testing.assert_allclose(pb, 0.5 * motors.supply_pressure_pa)
+    # the same commands with power on do make the oil flow
+    motors.powered = True
+    motors.step(np.array([1.0, -1.0, 5.0, -5.0]), ZERO, ZERO)
+    assert np.all(np.abs(motors.valve_flow_m3_s) > 1e-6)
+
+
+# ------------------------------------------------------------------------------ stick-slip
+
+
+@pytest.mark.parametrize("torque_factor", [0.5, 0.9])
+def test_torque_below_breakaway_does_not_move_the_motor(torque_factor: float) -> None:
+    p = HydraulicParams()
+    motors = HydraulicMotors(p)
+    ks = motors.k_spring
+    torque = torque_factor * p.breakaway_friction_nm
+    angles = _ramp_joint_and_hold(motors, -torque / ks, ramp_ticks=100, hold_ticks=300)
+    np.testing.assert_array_equal(angles, 0.0)
+    # the spring keeps pressing on the motor with the constant torque
+    np.testing.assert_allclose(motors.spring_torque_nm, torque, rtol=1e-12)
+
+
+@pytest.mark.parametrize("torque_factor", [2.0, 5.0])
+def test_torque_above_breakaway_moves_the_motor(torque_factor: float) -> None:
+    p = HydraulicParams()
+    motors = HydraulicMotors(p)
+    ks = motors.k_spring
+    torque = torque_factor * p.breakaway_friction_nm
+    q_final = -torque / ks
+    angles = _ramp_joint_and_hold(motors, q_final, ramp_ticks=100, hold_ticks=300)
+    # the motor gives way in the direction the spring pushes it, by a good part of the motion
+    assert np.all(angles[-1] < 0.0)
+    assert np.all(np.abs(angles[-1]) > 0.1 * np.abs(q_final))
+    # and the torque it lets through stays above the breakaway level
+    assert np.all(motors.spring_torque_nm > p.breakaway_friction_nm)
+    assert np.all(motors.spring_torque_nm < torque)
+
+
+def test_breakaway_level_is_the_parameter() -> None:
+    # 2 N m moves the motor with the default 1 N m breakaway, not with a 3 N m one
+    strong = HydraulicParams(breakaway_friction_nm=3.0, coulomb_friction_nm=2.5)
+    motors = HydraulicMotors(strong)
+    angles = _ramp_joint_and_hold(motors, -2.0 / motors.k_spring, ramp_ticks=100, hold_ticks=100)
+    np.testing.assert_array_equal(angles, 0.0)
+
+
+def test_the_compiled_step_equals_the_python_reference_bit_for_bit() -> None:
+    """_motor_kernel (numba) and _step_python do the same arithmetic: identical states over
+    saturating commands, stick-slip, power cuts and a supply pressure change."""
+    a, b = HydraulicMotors(), HydraulicMotors()
+    rng = np.random.default_rng(3)
+    q, qd = np.zeros(4), np.zeros(4)
+    for i in range(6000):
+        v = rng.standard_normal(4) * (3.0 if i % 1500 < 700 else 0.05)
+        if i == 2000:
+            a.powered = b.powered = False
+        if i == 3000:
+            a.powered = b.powered = True
+            a.set_supply_pressure(5e6)
+            b.set_supply_pressure(5e6)
+        ta = a.step(v, q, qd).copy()
+        tb = b._step_python(v, q, qd).copy()
+        np.testing.assert_array_equal(ta, tb)
+        np.testing.assert_array_equal(a._state, b._state)
+        assert a.spring_torque_list == b.spring_torque_list
+        q = q + 1e-3 * qd
+        qd = 0.95 * qd + 0.02 * ta
+    assert np.abs(a.motor_velocity_rad_s).max() > 0 or np.abs(a.spring_torque_nm).max() > 1.0
