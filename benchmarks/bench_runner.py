@@ -37,9 +37,9 @@ from controller.backend import ActuatorCommand, SensorFrame
 from controller.checks import check_int_range, check_range
 from controller.control.model import ExoModel
 from controller.control.tick import Controller, Mode
-from controller.design.bench import default_design
 from controller.design.experiments import TRACKING_START_RAD, tracking_reference
 from controller.device import DT_S, N_JOINTS
+from controller.sim.design import sim_design
 from controller.sim.runner import build_simulation
 from controller.sim.simulator import SimBackend
 
@@ -130,7 +130,7 @@ def measure_ticks(n: int, seed: int) -> dict[str, np.ndarray]:
     total = WARMUP_TICKS + n
     ref_q, ref_qd = _reference(total)
     backend = SimBackend(ExoModel(0.30, 0.22), q0_rad=TRACKING_START_RAD, seed=seed)
-    controller = Controller(ExoModel(0.30, 0.22), default_design())
+    controller = Controller(ExoModel(0.30, 0.22), sim_design())
     frame = SensorFrame()
     command = ActuatorCommand(power_enable=True)
     backend.read(frame)

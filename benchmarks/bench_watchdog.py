@@ -40,7 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from controller.rt.link import CommandKind, LinkClient, segment_path
+from controller.commands import CommandKind
+from controller.rt.link import LinkClient, segment_path
 
 __all__ = ["main"]
 

@@ -185,35 +185,50 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from controller.design import experiments as ex
-
     if args.command == "sim":
-        if args.experiment == "tracking":
-            r = ex.tracking(args.profile, args.load)
-            printer = _print_tracking
-        elif args.experiment == "torque-bandwidth":
-            amps = args.amplitude or [1.0, 5.0, 10.0, 15.0, 20.0]
-            r, frfs = ex.torque_bandwidth(amps, nbits=args.bits, repetitions=args.repetitions)
-            if args.plot:
-                ex.plot_bandwidth(frfs, args.plot)
-                r["plot"] = args.plot
-            printer = _print_bandwidth
-        elif args.experiment == "gravity":
-            r = ex.gravity()
-            printer = _print_gravity
-        else:
-            r = ex.cycloid(args.joint, args.amplitude, args.max_velocity, load=args.load)
-            printer = _print_cycloid
-        if args.json:
-            print(json.dumps(r, indent=2))
-        else:
-            printer(r)
-        return 0
+        return _run_sim(args)
     if args.command == "controller":
         return _run_controller(args)
     if args.command == "doctor":
         return _run_doctor(args)
     return 2
+
+
+def _run_sim(args: argparse.Namespace) -> int:
+    # The design tools (python-control, scipy, the plant identification) are imported by the
+    # experiments only: ``limpact controller`` never loads them.
+    warnings.filterwarnings("ignore", module="control")
+    from controller.design import experiments as ex
+
+    try:
+        return _run_experiment(args, ex)
+    except ex.ExperimentTrippedError as exc:
+        sys.stderr.write(f"limpact: the safety layer stopped the run: {exc}\n")
+        return 1
+
+
+def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
+    if args.experiment == "tracking":
+        r = ex.tracking(args.profile, args.load)
+        printer = _print_tracking
+    elif args.experiment == "torque-bandwidth":
+        amps = args.amplitude or [1.0, 5.0, 10.0, 15.0, 20.0]
+        r, frfs = ex.torque_bandwidth(amps, nbits=args.bits, repetitions=args.repetitions)
+        if args.plot:
+            ex.plot_bandwidth(frfs, args.plot)
+            r["plot"] = args.plot
+        printer = _print_bandwidth
+    elif args.experiment == "gravity":
+        r = ex.gravity()
+        printer = _print_gravity
+    else:
+        r = ex.cycloid(args.joint, args.amplitude, args.max_velocity, load=args.load)
+        printer = _print_cycloid
+    if args.json:
+        print(json.dumps(r, indent=2))
+    else:
+        printer(r)
+    return 0
 
 
 #: Top-level commands that belong to the server package; they are forwarded to
@@ -316,11 +331,11 @@ def _timing_line(report: Any) -> str:
 def _start_controller(options: Any) -> Any:
     """ControllerProcess.create, with the refusals turned into one line and exit code 2."""
     from controller.hw.daq import DaqUnavailable
+    from controller.process import create_process
     from controller.rt.link import StationBusyError
-    from controller.rt.runtime import ControllerProcess
 
     try:
-        return ControllerProcess.create(options)
+        return create_process(options)
     except (StationBusyError, DaqUnavailable) as exc:
         sys.stderr.write(f"limpact: error: {exc}\n")
         return None
@@ -396,7 +411,7 @@ def _doctor_checks(report: Any) -> list[tuple[str, bool]]:
 
 
 def _run_doctor(args: argparse.Namespace) -> int:
-    from controller.rt.link import CommandKind
+    from controller.commands import CommandKind
 
     seconds = args.seconds
     if not (math.isfinite(seconds) and 0 < seconds <= 3600):
@@ -456,17 +471,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return server_main(args_list)
     args = _build_parser().parse_args(args_list)
-    warnings.filterwarnings("ignore", module="control")
-    from controller.design.experiments import ExperimentTrippedError
-
     try:
         return _run(args)
     except ValueError as exc:
         sys.stderr.write(f"limpact: error: {exc}\n")
         return 2
-    except ExperimentTrippedError as exc:
-        sys.stderr.write(f"limpact: the safety layer stopped the run: {exc}\n")
-        return 1
     except KeyboardInterrupt:
         return 130
 

@@ -30,6 +30,7 @@ __all__ = [
     "ROM_MIN_RAD",
     "SPRING_STIFFNESS_NM_PER_RAD",
     "TORQUE_RESOLUTION_NM",
+    "TRACKING_PERIODS_S",
     "UPPER_ARM_RANGE_M",
     "joint_index",
 ]
@@ -102,3 +103,6 @@ def joint_index(joint: int | str) -> int:
     if isinstance(joint, bool) or not isinstance(joint, int) or not 1 <= joint <= N_JOINTS:
         raise ValueError(f"joint {joint!r} is unknown; allowed: 1-4 or q1-q4")
     return joint - 1
+
+#: Table IV: ramp periods (s) of the tracking test's cycloids, per joint, slow and fast profile.
+TRACKING_PERIODS_S = {"slow": (1.0, 1.0, 1.0, 1.0), "fast": (0.75, 0.5, 0.4, 0.25)}

@@ -30,11 +30,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 from enum import IntEnum, IntFlag
+from typing import Any
 
 import numpy as np
 
 from controller.backend import ActuatorCommand, SensorFrame
 from controller.checks import check_int_range, check_positive, check_range
+from controller.commands import REQUEST_KINDS, Request
 from controller.device import (
     DT_S,
     JOINT_LABELS,
@@ -52,7 +54,6 @@ from controller.device import (
 __all__ = [
     "BLACK_BOX_SAMPLES",
     "DEVICE_MAX_POWER_W",
-    "REQUEST_KINDS",
     "RETURN_TIMEOUT_S",
     "RETURN_TOLERANCE_RAD",
     "BlackBox",
@@ -68,19 +69,6 @@ __all__ = [
 DEVICE_MAX_POWER_W = 3200.0
 #: Two seconds at 1 kHz.
 BLACK_BOX_SAMPLES = 2 * RATE_HZ
-#: The kinds of :meth:`SafetyLayer.request`.
-REQUEST_KINDS = (
-    "power_on",
-    "power_off",
-    "arm",
-    "start",
-    "stop",
-    "finish",
-    "abort",
-    "reset",
-    "estop",
-    "return_to_range",
-)
 #: While the arm is brought back into the patient's range (``return_to_range``), how much
 #: further out than it has already been a returning joint may go before the ROM stop trips, rad.
 RETURN_TOLERANCE_RAD = 0.02
@@ -1230,7 +1218,8 @@ class SafetyLayer:
         Parameters
         ----------
         kind : str
-            One of :data:`REQUEST_KINDS`.
+            A :class:`~controller.commands.Request` (one of
+            :data:`controller.commands.REQUEST_KINDS`).
         tick : int
             The tick at which the request is handled (the clock).
         program_checked : bool
@@ -1452,15 +1441,16 @@ class SafetyLayer:
         return self._move("reset", SafetyState.OFF, tick)
 
 
-_HANDLERS = {
-    "power_on": SafetyLayer._req_power_on,
-    "power_off": SafetyLayer._req_power_off,
-    "arm": SafetyLayer._req_arm,
-    "start": SafetyLayer._req_start,
-    "stop": SafetyLayer._req_stop,
-    "finish": SafetyLayer._req_finish,
-    "abort": SafetyLayer._req_abort,
-    "reset": SafetyLayer._req_reset,
-    "estop": SafetyLayer._req_estop,
-    "return_to_range": SafetyLayer._req_return_to_range,
+_HANDLERS: dict[str, Any] = {
+    Request.POWER_ON: SafetyLayer._req_power_on,
+    Request.POWER_OFF: SafetyLayer._req_power_off,
+    Request.ARM: SafetyLayer._req_arm,
+    Request.START: SafetyLayer._req_start,
+    Request.STOP: SafetyLayer._req_stop,
+    Request.FINISH: SafetyLayer._req_finish,
+    Request.ABORT: SafetyLayer._req_abort,
+    Request.RESET: SafetyLayer._req_reset,
+    Request.ESTOP: SafetyLayer._req_estop,
+    Request.RETURN_TO_RANGE: SafetyLayer._req_return_to_range,
 }
+assert set(_HANDLERS) == set(Request), "every request has its handler"

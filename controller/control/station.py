@@ -35,10 +35,10 @@ from typing import Protocol
 import numpy as np
 
 from controller.backend import ActuatorCommand, SensorFrame
+from controller.commands import REQUEST_OF, CommandKind, Request
 from controller.control.safety import BlackBox, SafetyInputs, SafetyLayer, SafetyLimits, SafetyState
 from controller.control.tick import Controller, ControllerState, Mode
 from controller.device import DT_S, MAX_TORQUE_NM, N_JOINTS
-from controller.rt.link import CommandKind
 
 __all__ = [
     "CHANNELS",
@@ -157,17 +157,7 @@ _IDLE_MODES = (Mode.ZERO_IMPEDANCE, Mode.HOLD)
 _POWERED_STATES = frozenset({SafetyState.IDLE, SafetyState.ARMED, SafetyState.RUNNING})
 _PROGRAM_MODES = (Mode.POSITION, Mode.TORQUE)
 _LIMITS_PAYLOAD = 13  # 4 torque limits, power limit, 4 ROM minima, 4 ROM maxima
-#: Commands without payload that are safety-layer requests.
-_REQUESTS = {
-    CommandKind.POWER_ON: "power_on",
-    CommandKind.POWER_OFF: "power_off",
-    CommandKind.START: "start",
-    CommandKind.STOP: "stop",
-    CommandKind.ABORT: "abort",
-    CommandKind.RESET_FAULT: "reset",
-    CommandKind.ESTOP: "estop",
-    CommandKind.RETURN_TO_RANGE: "return_to_range",
-}
+_REQUESTS = REQUEST_OF
 #: Speed of the reference that ``RETURN_TO_RANGE`` slews into the patient range, rad/s (about
 #: 5.7 deg/s: slow enough to be watched and stopped, fast enough to end in a few seconds).
 RETURN_SPEED_RAD_S = 0.1
@@ -338,7 +328,7 @@ class Station:
                     f"ARM refused: program {int(pid)} starts {float(gap[j]):.3f} rad from the "
                     f"current pose on q{j + 1}; allowed <= {ARM_POSE_TOLERANCE_RAD} rad"
                 )
-        ok, reason = self.safety.request("arm", tick, program_checked=True)
+        ok, reason = self.safety.request(Request.ARM, tick, program_checked=True)
         if not ok:
             return False, reason
         self.program = program
@@ -489,7 +479,7 @@ class Station:
         ctl = self.controller
         i = self.program_index
         if prog is None or i >= prog.n_samples:
-            ok, _ = self.safety.request("finish", tick)
+            ok, _ = self.safety.request(Request.FINISH, tick)
             if ok:
                 self.program_finished = self.program_id
             self._follow_state(tick)
@@ -499,7 +489,7 @@ class Station:
         tau = prog.ref_torque_nm[i]
         if not prog.intact():
             # The buffer was overwritten under us: hold and latch a fault.
-            self.safety.request("abort", tick)
+            self.safety.request(Request.ABORT, tick)
             self._follow_state(tick)
             return
         if self.program_mode == Mode.TORQUE:

@@ -1,12 +1,11 @@
 """Joint torque loop: lead-lag controller with a Smith predictor (Fig. 9, Eq. 12 of the paper).
 
-Design happens once, outside the tick, with python-control: the continuous lead-lag
-``C(s) = k_i (1 + s Ti)/(s Ti) * k alpha (1 + s T)/(1 + s alpha T)`` and the 100 Hz second-order
-Butterworth ``F(s)`` are discretised at 1 kHz (Tustin), the estimated motor plant ``P_hat(z)``
-(identified from the simulated motor, see :mod:`controller.design.identify`) is used as it is, and
-the
-estimated delay ``t_d_hat`` is an integer number of ticks. :func:`design_margins` reports the
-margins of the designed loop ``C * P_hat`` (no delay), as the paper does.
+This is the run-time half. The design (the lead-lag of Eq. 12 and the 100 Hz Butterworth
+discretised at 1 kHz, the identified motor plant, the delay) is made offline with
+python-control (:mod:`controller.design.torque_design`) and reaches the controller as data: a
+:class:`SmithPredictorDesign` of plain discrete state-space matrices, read from a JSON file
+(:meth:`SmithPredictorDesign.load`; the simulated motors' design ships with
+:mod:`controller.sim`). Nothing here imports python-control or scipy.
 
 At run time :class:`TorqueLoop` evaluates, for all four joints at once::
 
@@ -21,127 +20,157 @@ Every joint uses the same controller, as on the device.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
-import control
 import numpy as np
+import numpy.typing as npt
 
-from controller.checks import check_int_range, check_positive, check_range
+from controller.checks import check_int_range, check_positive
 from controller.device import DT_S, N_JOINTS
 
-__all__ = [
-    "LeadLagDesign",
-    "SmithPredictorDesign",
-    "TorqueLoop",
-    "butterworth2",
-    "design_margins",
-    "lead_lag",
-]
+__all__ = ["DESIGN_FORMAT", "DiscreteStateSpace", "SmithPredictorDesign", "TorqueLoop"]
+
+#: The ``format`` of a design file; a file of another format is refused.
+DESIGN_FORMAT = "limpact-torque-loop-design/1"
 
 
-@dataclass(frozen=True)
-class LeadLagDesign:
-    """Lead-lag parameters of Eq. 12 with the paper's values as defaults (Section IV-D)."""
+@dataclass(frozen=True, eq=False)
+class DiscreteStateSpace:
+    """A single-input single-output discrete system ``x' = A x + B u, y = C x + D u``.
 
-    lag_time_constant_s: float = 0.008  # Ti
-    lead_time_constant_s: float = 0.069  # T
-    lead_ratio: float = 0.15  # alpha, 0 < alpha < 1
-    gain_v_per_nm: float = 0.060  # k_i * k = 60 mV/Nm
-
-    def __post_init__(self) -> None:
-        check_positive("lag_time_constant_s", self.lag_time_constant_s, "s", hi=10.0)
-        check_positive("lead_time_constant_s", self.lead_time_constant_s, "s", hi=10.0)
-        check_range("lead_ratio", self.lead_ratio, 0.0, 1.0, lo_open=True, hi_open=True)
-        check_positive("gain_v_per_nm", self.gain_v_per_nm, "V/Nm", hi=10.0)
-
-    @property
-    def peak_lead_frequency_hz(self) -> float:
-        """Frequency of the lead's maximum phase, 1 / (2 pi T sqrt(alpha))."""
-        return 1.0 / (2.0 * math.pi * self.lead_time_constant_s * math.sqrt(self.lead_ratio))
-
-
-def lead_lag(design: LeadLagDesign) -> control.TransferFunction:
-    """Continuous lead-lag controller of Eq. 12 (V per N m).
-
-    The gain is split so that ``k_i * k`` equals ``design.gain_v_per_nm``; the lead's static gain
-    ``k alpha`` and its high-frequency gain ``k`` follow from Eq. 12 as written.
+    ``A`` is (n, n), ``B`` (n, 1), ``C`` (1, n), ``D`` (1, 1); ``dt`` is the sample time, s.
+    The attribute names are python-control's, so that the design code can hand its systems over
+    as they are.
     """
-    ti = design.lag_time_constant_s
-    t = design.lead_time_constant_s
-    a = design.lead_ratio
-    s = control.tf("s")
-    lag = (1 + s * ti) / (s * ti)
-    lead = a * (1 + s * t) / (1 + s * a * t)
-    return design.gain_v_per_nm * lag * lead
 
-
-def butterworth2(cutoff_hz: float) -> control.TransferFunction:
-    """Second-order Butterworth low-pass (damping 1/sqrt(2)) with unit static gain."""
-    check_positive("cutoff_hz", cutoff_hz, "Hz")
-    w = 2.0 * math.pi * cutoff_hz
-    s = control.tf("s")
-    return w * w / (s * s + math.sqrt(2.0) * w * s + w * w)
-
-
-@dataclass(frozen=True)
-class SmithPredictorDesign:
-    """A complete torque-loop design: controller, estimated plant, delay and filter."""
-
-    controller: control.StateSpace  # discrete, dt = DT_S, V per N m
-    plant_estimate: control.StateSpace  # discrete, strictly proper, N m per V, no delay
-    delay_ticks: int
-    filter: control.StateSpace  # discrete disturbance filter
-    valve_limit_v: float = 10.0
+    A: npt.NDArray[np.float64]
+    B: npt.NDArray[np.float64]
+    C: npt.NDArray[np.float64]
+    D: npt.NDArray[np.float64]
+    dt: float = DT_S
 
     @classmethod
-    def build(
-        cls,
-        plant_estimate: control.LTI,
-        *,
-        delay_ticks: int,
-        lead_lag_design: LeadLagDesign | None = None,
-        filter_cutoff_hz: float = 100.0,
-        valve_limit_v: float = 10.0,
-        dt_s: float = DT_S,
-    ) -> SmithPredictorDesign:
-        """Discretise the controller and filter (Tustin) and pair them with the plant estimate."""
-        check_int_range("delay_ticks", delay_ticks, 0, 100)
-        check_range("filter_cutoff_hz", filter_cutoff_hz, 1.0, 0.5 / dt_s, "Hz", hi_open=True)
-        lld = lead_lag_design or LeadLagDesign()
-        c = control.ss(control.sample_system(lead_lag(lld), dt_s, method="tustin"))
-        f = control.ss(control.sample_system(butterworth2(filter_cutoff_hz), dt_s, "tustin"))
-        p = control.ss(plant_estimate)
-        if not p.isdtime() or not math.isclose(float(p.dt), dt_s):
-            raise ValueError(f"plant_estimate must be discrete with dt {dt_s} s")
-        if np.any(np.abs(np.asarray(p.D)) > 0):
-            raise ValueError("plant_estimate must be strictly proper (no direct feedthrough)")
-        return cls(c, p, int(delay_ticks), f, float(valve_limit_v))
+    def of(cls, sys: Any, name: str = "system") -> DiscreteStateSpace:
+        """Copy ``A, B, C, D, dt`` of any state-space object (or mapping), checking the shapes."""
+        def get(key: str) -> Any:
+            return sys[key] if isinstance(sys, dict) else getattr(sys, key)
+
+        try:
+            mats = [np.array(get(k), dtype=np.float64, ndmin=2) for k in ("A", "B", "C", "D")]
+            dt = float(get("dt"))
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
+            raise ValueError(f"{name} is not a state-space system: {exc}") from None
+        a, b, c, d = mats
+        n = a.shape[0]
+        if a.shape != (n, n) or b.shape != (n, 1) or c.shape != (1, n) or d.shape != (1, 1):
+            raise ValueError(
+                f"{name} has shapes A {a.shape}, B {b.shape}, C {c.shape}, D {d.shape}; "
+                "allowed A (n, n), B (n, 1), C (1, n), D (1, 1)"
+            )
+        if not all(np.all(np.isfinite(m)) for m in (a, b, c, d)):
+            raise ValueError(f"{name} has values that are not finite")
+        if not math.isclose(dt, DT_S):
+            raise ValueError(f"{name} has dt {dt!r} s; allowed: {DT_S} s (the controller's tick)")
+        return cls(a, b, c, d, dt)
+
+    @property
+    def order(self) -> int:
+        """Number of states."""
+        return int(self.A.shape[0])
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready matrices (lists of rows) and ``dt``."""
+        return {k: getattr(self, k).tolist() for k in ("A", "B", "C", "D")} | {"dt": self.dt}
 
 
-def design_margins(design: SmithPredictorDesign) -> dict[str, float | None]:
-    """Margins of the designed loop ``C * P_hat`` (without delay) and its closed-loop bandwidth.
+@dataclass(frozen=True, eq=False)
+class SmithPredictorDesign:
+    """A complete torque-loop design: controller, estimated plant, delay and filter.
 
-    Returns ``phase_margin_deg``, ``gain_margin_db`` (None when infinite: the phase never
-    crosses -180 deg), ``crossover_hz`` and ``bandwidth_hz`` (-3 dB of ``L / (1 + L)``).
+    ``controller`` is V per N m, ``plant_estimate`` N m per V (strictly proper, no delay),
+    ``filter`` the disturbance filter; all discrete at the controller's tick.
     """
-    loop = control.series(design.controller, design.plant_estimate)
-    gm, pm, _wcg, wcp = control.margin(loop)
-    closed = control.feedback(loop, 1)
-    dt = float(design.controller.dt)
-    freqs = np.logspace(-1, math.log10(0.499 / dt), 4000)
-    mag = np.abs(np.asarray(closed(np.exp(2j * math.pi * freqs * dt))))
-    ref = mag[0]
-    below = np.nonzero(mag < ref / math.sqrt(2.0))[0]
-    # first crossing below -3 dB after any resonance peak
-    bw = float(freqs[below[0]]) if below.size else None
-    gm_db = None if (gm is None or not np.isfinite(gm)) else 20.0 * math.log10(gm)
-    return {
-        "phase_margin_deg": float(pm) if np.isfinite(pm) else None,
-        "gain_margin_db": gm_db,
-        "crossover_hz": float(wcp) / (2 * math.pi) if np.isfinite(wcp) else None,
-        "bandwidth_hz": bw,
-    }
+
+    controller: DiscreteStateSpace
+    plant_estimate: DiscreteStateSpace
+    delay_ticks: int
+    filter: DiscreteStateSpace
+    valve_limit_v: float = 10.0
+    #: Where the design came from (free text kept in the file: the plant it was identified on).
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        check_int_range("delay_ticks", self.delay_ticks, 0, 100)
+        check_positive("valve_limit_v", self.valve_limit_v, "V")
+        if np.any(np.abs(self.plant_estimate.D) > 0):
+            raise ValueError("plant_estimate must be strictly proper (no direct feedthrough)")
+
+    # -------------------------------------------------------------- as data
+    def as_dict(self) -> dict[str, Any]:
+        """The design file's content (see :meth:`from_dict`)."""
+        return {
+            "format": DESIGN_FORMAT,
+            "source": self.source,
+            "dt_s": DT_S,
+            "delay_ticks": self.delay_ticks,
+            "valve_limit_v": self.valve_limit_v,
+            "controller": self.controller.as_dict(),
+            "plant_estimate": self.plant_estimate.as_dict(),
+            "filter": self.filter.as_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Any, name: str = "design") -> SmithPredictorDesign:
+        """Read a design written by :meth:`as_dict`; every problem is a ``ValueError``."""
+        if not isinstance(data, dict):
+            raise ValueError(f"{name} must be a JSON object; got {type(data).__name__}")
+        if data.get("format") != DESIGN_FORMAT:
+            raise ValueError(
+                f"{name} has format {data.get('format')!r}; allowed: {DESIGN_FORMAT!r}"
+            )
+        parts = {}
+        for key in ("controller", "plant_estimate", "filter"):
+            if not isinstance(data.get(key), dict):
+                raise ValueError(f"{name} has no {key!r} system")
+            parts[key] = DiscreteStateSpace.of(data[key], f"{name}: {key}")
+        delay = data.get("delay_ticks")
+        limit = data.get("valve_limit_v", 10.0)
+        if not isinstance(delay, int) or isinstance(delay, bool):
+            raise ValueError(f"{name} has delay_ticks {delay!r}; allowed: an integer 0..100")
+        if not isinstance(limit, int | float) or isinstance(limit, bool):
+            raise ValueError(f"{name} has valve_limit_v {limit!r}; allowed: a number of volts")
+        return cls(
+            parts["controller"],
+            parts["plant_estimate"],
+            delay,
+            parts["filter"],
+            float(limit),
+            str(data.get("source", "")),
+        )
+
+    def save(self, path: str | Path) -> Path:
+        """Write the design as JSON (full float precision)."""
+        out = Path(path)
+        out.write_text(json.dumps(self.as_dict(), indent=1) + "\n")
+        return out
+
+    @classmethod
+    def load(cls, path: str | Path) -> SmithPredictorDesign:
+        """Read a design file; a missing or malformed file is a ``ValueError`` naming it."""
+        p = Path(path)
+        try:
+            data = json.loads(p.read_text())
+        except OSError as exc:
+            raise ValueError(
+                f"torque-loop design {str(p)!r} cannot be read: {exc.strerror}"
+            ) from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"torque-loop design {str(p)!r} is not JSON: {exc}") from None
+        return cls.from_dict(data, f"torque-loop design {str(p)!r}")
 
 
 class TorqueLoop:

@@ -17,6 +17,7 @@ import numpy as np
 
 from controller.control.torque_loop import SmithPredictorDesign, TorqueLoop
 from controller.design.identify import ArxModel, arx_fit
+from controller.design.torque_design import build_design
 from controller.device import DT_S, N_JOINTS
 from controller.protocols.signals import prbs
 from controller.sim.hydraulics import HydraulicMotors, HydraulicParams
@@ -137,4 +138,28 @@ def default_design(
     candidates = [m for amp, m in models.items() if amp >= 5.0] or list(models.values())
     chosen = min(candidates, key=lambda m: _gain_at(m, 30.0))
     plant = control.ss(chosen.transfer_function(include_delay=False))
-    return SmithPredictorDesign.build(plant, delay_ticks=smith_delay_ticks)
+    where = "default" if params is None else "non-default"
+    return build_design(
+        plant,
+        delay_ticks=smith_delay_ticks,
+        source=(
+            f"identified on the simulated motors ({where} HydraulicParams) by "
+            "controller.design.bench.default_design"
+        ),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m controller.design.bench --write FILE``: identify and write the design."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m controller.design.bench")
+    parser.add_argument("--write", required=True, help="the design file to write (JSON)")
+    args = parser.parse_args(argv)
+    path = default_design().save(args.write)
+    print(f"wrote the torque-loop design identified on the simulated motors to {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -28,10 +28,10 @@ from controller.control.model import (
     rescue_dummy_arm,
     wrist_vertical_force,
 )
-from controller.control.torque_loop import design_margins
 from controller.design.bench import default_design, run_locked
 from controller.design.identify import FrequencyResponse, bandwidths, periodic_frf
-from controller.device import DT_S, JOINT_NAMES, MAX_TORQUE_NM, N_JOINTS
+from controller.design.torque_design import design_margins
+from controller.device import DT_S, JOINT_NAMES, MAX_TORQUE_NM, N_JOINTS, TRACKING_PERIODS_S
 from controller.protocols.protocol import MAX_PROTOCOL_VELOCITY_RAD_S
 from controller.protocols.signals import cycloid as cycloid_signal
 from controller.protocols.signals import cycloid_period_for_velocity, prbs
@@ -80,8 +80,6 @@ PAPER_TABLE_V: dict[str, dict[str, list[float | None]]] = {
     },
 }
 
-# Table IV ramp periods (s) of the cycloids, per joint.
-TRACKING_PERIODS_S = {"slow": (1.0, 1.0, 1.0, 1.0), "fast": (0.75, 0.5, 0.4, 0.25)}
 # Start pose and cycloid amplitudes of the tracking test (choice: large movements that show
 # the working area, as in Fig. 14, all inside Table I's ROM).
 TRACKING_START_RAD = np.deg2rad(np.array([20.0, 20.0, -35.0, 80.0]))

@@ -267,6 +267,9 @@ class DaqConfig:
     pressure_b: AnalogInputGroupConfig
     supply_pressure: SupplyPressureConfig
     digital: DigitalConfig
+    #: The torque-loop design file identified on this station's motors (``[torque_loop]
+    #: design``); None: the controller falls back on the simulated motors' design and says so.
+    torque_loop_design: Path | None = None
     source: str = "<config>"
 
     @property
@@ -590,7 +593,27 @@ _SECTIONS = (
     "pressure_b",
     "supply_pressure",
     "digital",
+    "torque_loop",
 )
+_OPTIONAL_SECTIONS = ("timing", "torque_loop")
+
+
+def _parse_torque_loop(tbl: _Table, source: str) -> Path | None:
+    """``[torque_loop] design = "FILE.json"``: the design identified on this station's motors."""
+    raw = tbl.data.get("design")
+    tbl.used.add("design")
+    tbl.refuse_unknown()
+    if raw is None:
+        return None
+    if not isinstance(raw, str) or not raw.strip():
+        raise ValueError(
+            f"torque_loop.design {raw!r} is not allowed; allowed: the path of a torque-loop "
+            "design file (JSON), relative to this file"
+        )
+    path = Path(raw)
+    if not path.is_absolute() and source != "<config>":
+        path = Path(source).parent / path
+    return path
 
 
 def _check_unique_channels(named: list[tuple[str, str]]) -> None:
@@ -628,7 +651,7 @@ def parse_daq_config(data: Mapping[str, Any], *, source: str = "<config>") -> Da
         raise ValueError(
             f"unknown section [{unknown[0]}]; allowed sections: {', '.join(_SECTIONS)}"
         )
-    missing = [s for s in _SECTIONS if s != "timing" and s not in data]
+    missing = [s for s in _SECTIONS if s not in _OPTIONAL_SECTIONS and s not in data]
     if missing:
         raise ValueError(f"missing section [{missing[0]}]")
 
@@ -665,6 +688,7 @@ def parse_daq_config(data: Mapping[str, Any], *, source: str = "<config>") -> Da
     timing = _parse_timing(
         _Table(data.get("timing", {}), "timing"), _device_of(pots.channels[0]), ai_devices
     )
+    design = _parse_torque_loop(_Table(data.get("torque_loop", {}), "torque_loop"), source)
     return DaqConfig(
         timing=timing,
         valves=valves,
@@ -676,6 +700,7 @@ def parse_daq_config(data: Mapping[str, Any], *, source: str = "<config>") -> Da
         pressure_b=pb,
         supply_pressure=supply,
         digital=digital,
+        torque_loop_design=design,
         source=source,
     )
 

@@ -30,7 +30,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from controller.design.experiments import TRACKING_PERIODS_S
+from controller.device import TRACKING_PERIODS_S
 from controller.protocols.protocol import Block, Protocol
 
 __all__ = [
@@ -74,7 +74,7 @@ MULTISINE_FADE_S = 1.0
 MULTISINE_SEED = 20
 
 #: Cycloid tracking: start pose and amplitudes, rad (choices, see the protocol's description);
-#: the ramp periods are Table IV's (:data:`controller.design.experiments.TRACKING_PERIODS_S`).
+#: the ramp periods are Table IV's (:data:`controller.device.TRACKING_PERIODS_S`).
 TRACKING_START_POSE_RAD = (0.0, 0.0, float(np.deg2rad(-30.0)), float(np.deg2rad(60.0)))
 TRACKING_AMPLITUDES_RAD = tuple(float(a) for a in np.deg2rad([20.0, 20.0, 60.0, 30.0]))
 TRACKING_HOLD_S = 2.0

@@ -59,6 +59,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.checks import check_int_range, check_positive
+from controller.commands import CommandKind
 from controller.device import N_JOINTS, RATE_HZ
 
 __all__ = [
@@ -73,7 +74,6 @@ __all__ = [
     "AckStatus",
     "BlackBox",
     "Command",
-    "CommandKind",
     "ControllerLink",
     "LayoutMismatchError",
     "LinkClient",
@@ -144,23 +144,6 @@ class LayoutMismatchError(LinkError):
 
 class ProgramUnavailableError(LinkError):
     """The program asked for is not (or no longer) the ready program in the buffer."""
-
-
-class CommandKind(enum.IntEnum):
-    """What a command asks the controller to do (the controller decides what that means)."""
-
-    SET_MODE = 1
-    POWER_ON = 2
-    POWER_OFF = 3
-    ARM = 4
-    START = 5
-    ABORT = 6
-    STOP = 7
-    RESET_FAULT = 8
-    SET_LIMITS = 9
-    LOAD_PROGRAM = 10
-    ESTOP = 11
-    RETURN_TO_RANGE = 12
 
 
 class AckStatus(enum.IntEnum):

@@ -74,6 +74,7 @@ _TFD_CLOEXEC = 0o2000000
 _TFD_TIMER_ABSTIME = 1
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
+_MCL_ONFAULT = 4
 _PR_SET_TIMERSLACK = 29
 
 
@@ -318,12 +319,19 @@ def _request_mlock() -> Grant:
     name = "memory lock"
     try:
         libc = _get_libc()
+        # MCL_ONFAULT (Linux 4.4): a page is locked when it is first touched, so the loop's
+        # pages (touched by tick 0 and the first ticks) can never be paged out, and the
+        # libraries' pages the process never touches (most of LLVM, BLAS, pinocchio's
+        # dependencies) are neither read in nor held. Without it every mapped page would be
+        # faulted in and pinned: hundreds of MB for nothing (docs/runtime.md).
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
+            return Grant(name, True, "mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)")
         if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
             err = _os_error("mlockall")
             return Grant(name, False, f"{err.strerror}; pages may be swapped or faulted in")
     except (OSError, AttributeError) as exc:
         return Grant(name, False, f"{type(exc).__name__}: {exc}")
-    return Grant(name, True, "mlockall(MCL_CURRENT | MCL_FUTURE)")
+    return Grant(name, True, "mlockall(MCL_CURRENT | MCL_FUTURE); MCL_ONFAULT refused")
 
 
 def _set_timer_slack(slack_ns: int) -> Grant:

@@ -6,17 +6,14 @@
 1. create the station's :class:`~controller.rt.link.ControllerLink` (first, so that a second
    controller on the same station is refused at once with
    :class:`~controller.rt.link.StationBusyError`);
-2. build the backend: a :class:`~controller.sim.simulator.SimBackend` at :data:`SIM_START_POSE_RAD`
-(the
-   elbow a little flexed, every joint clear of its range-of-motion edge), or
-   :meth:`DaqBackend.from_config <controller.hw.daq.DaqBackend.from_config>` (which raises
-   :class:`~controller.hw.daq.DaqUnavailable` without ``nidaqmx`` or the NI driver);
-3. build the :class:`~controller.control.station.Station` (the runner's pieces: the controller's
-   :class:`~controller.control.model.ExoModel`, :func:`~controller.design.bench.default_design`,
-   Table IV
-   gains; the :class:`~controller.control.safety.SafetyLimits` defaults, which the server narrows
-   with
-   ``SET_LIMITS``), whose programs come from the link's program buffer;
+2. build the backend with the factory it is given (the runtime imports neither the simulator nor
+   the hardware: :mod:`controller.process` picks a
+   :class:`~controller.sim.simulator.SimBackend` or a :class:`~controller.hw.daq.DaqBackend`);
+3. build the :class:`~controller.control.station.Station`: the controller's
+   :class:`~controller.control.model.ExoModel`, the torque-loop design it is given as data
+   (:class:`~controller.control.torque_loop.SmithPredictorDesign`), Table IV gains, and the
+   :class:`~controller.control.safety.SafetyLimits` defaults, which the server narrows with
+   ``SET_LIMITS``; its programs come from the link's program buffer;
 4. run tick 0 unpaced (the safety layer sees real sensor values; power on needs one checked
    sample). It is published, but the controller heartbeat starts with the loop, so a client's
    ``controller_alive()`` means that the loop runs.
@@ -73,13 +70,14 @@ import numpy as np
 
 from controller.backend import ActuatorCommand, Backend
 from controller.checks import check_int_range, check_positive
+from controller.commands import CommandKind
 from controller.control.model import ExoModel
 from controller.control.safety import SafetyLimits, SafetyState
 from controller.control.station import CHANNELS, ProgramSource, Station
 from controller.control.tick import TABLE_IV_GAINS, Controller
-from controller.design.bench import default_design
+from controller.control.torque_loop import SmithPredictorDesign
 from controller.device import N_JOINTS, RATE_HZ, ROM_MAX_RAD, ROM_MIN_RAD
-from controller.rt.link import CommandKind, ControllerLink, check_station
+from controller.rt.link import ControllerLink, check_station
 from controller.rt.pacing import (
     DEFAULT_PACING,
     DEFAULT_SPIN_NS,
@@ -90,7 +88,6 @@ from controller.rt.pacing import (
     release_realtime,
     setup_realtime,
 )
-from controller.sim.simulator import SimBackend
 
 __all__ = [
     "BACKENDS",
@@ -347,32 +344,24 @@ class RunReport:
 
 # ---------------------------------------------------------------------------------- builders
 def build_station(
-    overrun_streak: int | None = None, heartbeat_timeout_s: float | None = None
+    design: SmithPredictorDesign,
+    overrun_streak: int | None = None,
+    heartbeat_timeout_s: float | None = None,
 ) -> Station:
     """The station of the controller process: the runner's controller, default limits.
 
     The controller's gravity model uses the default arm lengths (0.30 m, 0.22 m) and the
-    torque loop :func:`~controller.design.bench.default_design`; the safety limits are
+    torque loop ``design``; the safety limits are
     :class:`~controller.control.safety.SafetyLimits` ``()`` (20 N m, 250 W, the device ROM).
     """
     model = ExoModel(_UPPER_ARM_M, _FOREARM_M)
-    controller = Controller(model, default_design(), TABLE_IV_GAINS)
+    controller = Controller(model, design, TABLE_IV_GAINS)
     limits = SafetyLimits()
     if overrun_streak is not None:
         limits = replace(limits, overrun_streak=overrun_streak)
     if heartbeat_timeout_s is not None:
         limits = replace(limits, heartbeat_timeout_s=float(heartbeat_timeout_s))
     return Station(controller, limits)
-
-
-def _build_backend(options: RuntimeOptions) -> Backend:
-    if options.backend == "sim":
-        plant = ExoModel(_UPPER_ARM_M, _FOREARM_M)
-        return SimBackend(plant, q0_rad=np.array(options.start_pose_rad))
-    from controller.hw.daq import DaqBackend  # imports nidaqmx lazily, and only here
-
-    assert options.daq_config is not None
-    return DaqBackend.from_config(options.daq_config)
 
 
 class ExternalClockPacer:
@@ -439,8 +428,16 @@ class ControllerProcess:
         self.pacer: Pacer | ExternalClockPacer = self._make_pacer()
 
     @classmethod
-    def create(cls, options: RuntimeOptions) -> ControllerProcess:
-        """Create the link, build the backend and the station, run tick 0.
+    def create(
+        cls,
+        options: RuntimeOptions,
+        make_backend: Callable[[], Backend],
+        design: SmithPredictorDesign,
+    ) -> ControllerProcess:
+        """Create the link, build the backend (``make_backend()``) and the station, run tick 0.
+
+        ``design`` is the torque loop's (data, see :mod:`controller.control.torque_loop`).
+        :func:`controller.process.create_process` passes the ones ``options`` ask for.
 
         Raises
         ------
@@ -457,8 +454,10 @@ class ControllerProcess:
         backend: Backend | None = None
         proc: ControllerProcess | None = None
         try:
-            backend = _build_backend(options)
-            station = build_station(options.sim_overrun_streak, options.sim_heartbeat_timeout_s)
+            backend = make_backend()
+            station = build_station(
+                design, options.sim_overrun_streak, options.sim_heartbeat_timeout_s
+            )
             proc = cls(options, link, backend, station)
             # Tick 0 is published but not beaten: the controller heartbeat (which clients take
             # for "the loop runs") starts with the loop.

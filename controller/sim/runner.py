@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.backend import ActuatorCommand
+from controller.commands import CommandKind
 from controller.control.model import ArmLoad, ExoModel
 from controller.control.safety import SafetyLimits, SafetyState
 from controller.control.station import (
@@ -35,9 +36,9 @@ from controller.control.station import (
     device_limits,
 )
 from controller.control.tick import TABLE_IV_GAINS, Controller, ImpedanceGains, Mode
-from controller.design.bench import default_design
+from controller.control.torque_loop import SmithPredictorDesign
 from controller.device import DT_S, N_JOINTS
-from controller.rt.link import CommandKind
+from controller.sim.design import sim_design
 from controller.sim.hydraulics import HydraulicParams
 from controller.sim.simulator import SimBackend
 
@@ -220,6 +221,7 @@ def build_simulation(
     controller_mass_scale: dict[str, float] | None = None,
     gains: ImpedanceGains = TABLE_IV_GAINS,
     params: HydraulicParams | None = None,
+    design: SmithPredictorDesign | None = None,
     limits: SafetyLimits | None = None,
     power_on: bool = True,
     seed: int = 0,
@@ -233,7 +235,14 @@ def build_simulation(
     plant_model = ExoModel(upper_arm_m, forearm_m, load=load)
     ctl_model = ExoModel(upper_arm_m, forearm_m, load=load, mass_scale=controller_mass_scale)
     backend = SimBackend(plant_model, params, q0_rad=q0_rad, seed=seed)
-    controller = Controller(ctl_model, default_design(params), gains)
+    if design is None:
+        if params is not None:
+            raise ValueError(
+                "a plant with its own HydraulicParams needs its own torque-loop design; pass "
+                "design=controller.design.bench.default_design(params)"
+            )
+        design = sim_design()
+    controller = Controller(ctl_model, design, gains)
     station = Station(controller, limits or device_limits())
     sim = Simulation(station, backend)
     sim.step()  # one tick in OFF: the safety layer sees real sensor values before power on

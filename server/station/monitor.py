@@ -76,9 +76,10 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from controller.commands import CommandKind
 from controller.control.safety import Fault, SafetyState
 from controller.device import DT_S
-from controller.rt.link import Ack, CommandKind, LinkClient, LinkError, pid_alive, segment_path
+from controller.rt.link import Ack, LinkClient, LinkError, pid_alive, segment_path
 
 __all__ = [
     "CHANNEL_ALIASES",

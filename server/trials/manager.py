@@ -55,10 +55,11 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
+from controller.commands import CommandKind
 from controller.control.safety import SafetyLimits, SafetyState
 from controller.device import DT_S, N_JOINTS
 from controller.protocols.protocol import CompiledProgram, ProtocolError, compile_protocol
-from controller.rt.link import Ack, CommandKind, LinkClient, LinkError
+from controller.rt.link import Ack, LinkClient, LinkError
 from server.core.errors import (
     ConflictError,
     InsufficientStorageError,

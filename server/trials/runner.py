@@ -37,10 +37,11 @@ from typing import Any
 
 import numpy as np
 
+from controller.commands import CommandKind
 from controller.control.safety import Fault, SafetyLimits, SafetyState
 from controller.device import DT_S
 from controller.protocols.protocol import CompiledProgram
-from controller.rt.link import Ack, CommandKind, LinkClient
+from controller.rt.link import Ack, LinkClient
 from server.trials.disk import disk_full_text, is_disk_full
 from server.trials.recording import RecordingStats, TrialRecorder
 

@@ -20,8 +20,9 @@ import time
 
 import numpy as np
 
+from controller.commands import CommandKind
 from controller.control.safety import Fault, SafetyState
-from controller.rt.link import CommandKind, ControllerLink
+from controller.rt.link import ControllerLink
 
 __all__ = ["CHANNELS", "FakeController", "main"]
 

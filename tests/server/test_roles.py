@@ -7,7 +7,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from server.api.roles_doc import ROLE_ORDER, operations, render
+from server.roles_doc import ROLE_ORDER, operations, render
 from tests.server.conftest import FIT, ROLES, Api
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "api-roles.md"

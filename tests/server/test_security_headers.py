@@ -16,9 +16,9 @@ from starlette.applications import Starlette
 from starlette.responses import PlainTextResponse
 from starlette.routing import Route
 
-from server.api.roles_doc import operations
 from server.api.security_headers import SecurityHeadersMiddleware
 from server.app import create_app
+from server.roles_doc import operations
 from tests.server.conftest import PASSWORD, PATIENT, Api, make_settings
 
 

@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from controller.rt.link import CommandKind
+from controller.commands import CommandKind
 from server.app import create_app
 from server.core.config import Settings
 from server.domain.checklists import DON_TEMPLATE

@@ -26,7 +26,8 @@ from fastapi import HTTPException
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
-from controller.rt.link import CommandKind, LinkError
+from controller.commands import CommandKind
+from controller.rt.link import LinkError
 from server import __version__
 from server.api.deps import (
     CurrentPrincipalNow,

@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
 from controller.backend import ActuatorCommand
+from controller.commands import REQUEST_KINDS
 from controller.control.safety import (
-    REQUEST_KINDS,
     BlackBox,
     Fault,
     FaultRecord,

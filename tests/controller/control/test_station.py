@@ -9,11 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from controller.commands import CommandKind
 from controller.control.safety import Fault, SafetyState
 from controller.control.station import CHANNEL_INDEX, CHANNELS, LocalProgram, channel_slice
 from controller.control.tick import Mode
 from controller.device import DT_S, MAX_TORQUE_NM, N_JOINTS, ROM_MAX_RAD, ROM_MIN_RAD
-from controller.rt.link import CommandKind
 from controller.sim.runner import CommandRefusedError, build_simulation
 
 START = np.deg2rad([20.0, 20.0, -20.0, 60.0])

@@ -17,8 +17,8 @@ from controller import device
 from controller.backend import ActuatorCommand, SensorFrame
 from controller.control.model import ExoModel
 from controller.control.tick import TABLE_IV_GAINS, Controller, ImpedanceGains, Mode
-from controller.design.bench import default_design
 from controller.device import DT_S, MAX_TORQUE_NM, N_JOINTS, ROM_MAX_RAD, ROM_MIN_RAD
+from controller.sim.design import sim_design
 
 K = np.asarray(TABLE_IV_GAINS.stiffness_nm_per_rad)
 D = np.asarray(TABLE_IV_GAINS.damping_nm_s_per_rad)
@@ -52,7 +52,7 @@ def _frame(q_rad: np.ndarray, deflection_rad: np.ndarray | None = None) -> Senso
 
 
 def _controller(torque_limit_nm: float = MAX_TORQUE_NM) -> tuple[Controller, ActuatorCommand]:
-    ctl = Controller(ExoModel(0.30, 0.22), default_design(), torque_limit_nm=torque_limit_nm)
+    ctl = Controller(ExoModel(0.30, 0.22), sim_design(), torque_limit_nm=torque_limit_nm)
     return ctl, ActuatorCommand()
 
 

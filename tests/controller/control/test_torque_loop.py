@@ -11,15 +11,16 @@ import control
 import numpy as np
 import pytest
 
-from controller.control.torque_loop import (
+from controller.control.torque_loop import SmithPredictorDesign, TorqueLoop
+from controller.design.bench import default_design
+from controller.design.torque_design import (
     LeadLagDesign,
-    SmithPredictorDesign,
-    TorqueLoop,
+    as_lti,
+    build_design,
     butterworth2,
     design_margins,
     lead_lag,
 )
-from controller.design.bench import default_design
 from controller.device import DT_S, N_JOINTS
 
 # Section IV-D of the paper: Ti = 8 ms, T = 69 ms, alpha = 0.15, k_i k = 60 mV/Nm, peak phase
@@ -46,7 +47,7 @@ def _toy_plant() -> control.StateSpace:
 
 @pytest.fixture(scope="module")
 def identified_plant() -> control.StateSpace:
-    return default_design().plant_estimate
+    return as_lti(default_design().plant_estimate)
 
 
 # ------------------------------------------------------------------------- lead-lag, Eq. 12
@@ -115,17 +116,17 @@ def test_lead_lag_design_refuses_bad_values(kwargs: dict[str, float]) -> None:
 
 
 def test_tustin_controller_matches_the_continuous_one_below_100_hz() -> None:
-    design = SmithPredictorDesign.build(_toy_plant(), delay_ticks=0)
-    assert design.controller.isdtime(strict=True)
-    assert float(design.controller.dt) == DT_S
+    design = build_design(_toy_plant(), delay_ticks=0)
+    assert as_lti(design.controller).isdtime(strict=True)
+    assert design.controller.dt == DT_S
     f = np.linspace(0.5, 100.0, 400)
     hc = _freq_response(lead_lag(LeadLagDesign()), f)
-    hd = _freq_response(design.controller, f)
+    hd = _freq_response(as_lti(design.controller), f)
     np.testing.assert_allclose(np.abs(hd) / np.abs(hc), 1.0, atol=0.01)
     np.testing.assert_allclose(np.angle(hd / hc, deg=True), 0.0, atol=1.0)
     # Tustin maps s = 0 to z = 1 (the integrator stays one) and the lead pole s = -1/(alpha T)
     # to (1 - h) / (1 + h), h = dt / (2 alpha T)
-    poles = np.sort(np.real(control.poles(design.controller)))
+    poles = np.sort(np.real(control.poles(as_lti(design.controller))))
     h = DT_S / (2 * PAPER_ALPHA * PAPER_T_S)
     np.testing.assert_allclose(poles, sorted([(1 - h) / (1 + h), 1.0]), atol=1e-9)
 
@@ -137,20 +138,20 @@ def test_butterworth_is_minus_3_db_at_its_cutoff() -> None:
     assert 20 * math.log10(abs(h[1])) == pytest.approx(-3.0103, abs=1e-3)
     assert 20 * math.log10(abs(h[2])) == pytest.approx(-40.0, abs=0.1)  # second order
     # the discretised filter of the design: still about -3 dB at 100 Hz (Tustin warps a little)
-    design = SmithPredictorDesign.build(_toy_plant(), delay_ticks=0)
-    hd = _freq_response(design.filter, np.array([100.0]))
+    design = build_design(_toy_plant(), delay_ticks=0)
+    hd = _freq_response(as_lti(design.filter), np.array([100.0]))
     assert 20 * math.log10(abs(hd[0])) == pytest.approx(-3.0, abs=0.5)
 
 
 def test_build_refuses_a_continuous_or_proper_plant() -> None:
     with pytest.raises(ValueError, match="discrete"):
-        SmithPredictorDesign.build(control.ss(control.tf([1.0], [1.0, 1.0])), delay_ticks=0)
+        build_design(control.ss(control.tf([1.0], [1.0, 1.0])), delay_ticks=0)
     with pytest.raises(ValueError, match="strictly proper"):
-        SmithPredictorDesign.build(
+        build_design(
             control.ss(control.tf([1.0, 0.5], [1.0, -0.5], DT_S)), delay_ticks=0
         )
     with pytest.raises(ValueError, match="delay_ticks"):
-        SmithPredictorDesign.build(_toy_plant(), delay_ticks=-1)
+        build_design(_toy_plant(), delay_ticks=-1)
 
 
 # ------------------------------------------------------------ fused loop vs plain equations
@@ -217,7 +218,7 @@ def test_fused_loop_equals_the_plain_smith_predictor(
     delay_ticks: int, plant: str, identified_plant: control.StateSpace
 ) -> None:
     p_hat = identified_plant if plant == "identified" else _toy_plant()
-    design = SmithPredictorDesign.build(p_hat, delay_ticks=delay_ticks, valve_limit_v=1e9)
+    design = build_design(p_hat, delay_ticks=delay_ticks, valve_limit_v=1e9)
     fused = TorqueLoop(design)
     plain = PlainSmithPredictor(design)
     us = []
@@ -237,7 +238,7 @@ def test_delay_changes_the_output() -> None:
     # the same inputs through d = 0 and d = 2 give different commands (the delay is used)
     outs = []
     for d in (0, 2):
-        loop = TorqueLoop(SmithPredictorDesign.build(_toy_plant(), delay_ticks=d))
+        loop = TorqueLoop(build_design(_toy_plant(), delay_ticks=d))
         outs.append(np.array([loop.update(r, t).copy() for r, t in _random_inputs(200, 5)]))
     assert np.max(np.abs(outs[0] - outs[1])) > 1e-3
 
@@ -247,7 +248,7 @@ def test_delay_changes_the_output() -> None:
 
 def test_valve_command_is_clamped_at_the_valve_limit() -> None:
     limit = 2.5
-    loop = TorqueLoop(SmithPredictorDesign.build(_toy_plant(), delay_ticks=0, valve_limit_v=limit))
+    loop = TorqueLoop(build_design(_toy_plant(), delay_ticks=0, valve_limit_v=limit))
     ref = np.array([1e3, -1e3, 50.0, -50.0])
     outs = np.array([loop.update(ref, np.zeros(N_JOINTS)).copy() for _ in range(200)])
     assert np.max(np.abs(outs)) <= limit
@@ -270,7 +271,7 @@ def _ticks_to_leave_saturation(loop: TorqueLoop | PlainSmithPredictor, limit: fl
 
 def test_anti_windup_leaves_saturation_promptly_when_the_error_reverses() -> None:
     limit = 2.0
-    design = SmithPredictorDesign.build(_toy_plant(), delay_ticks=0, valve_limit_v=limit)
+    design = build_design(_toy_plant(), delay_ticks=0, valve_limit_v=limit)
     fused_ticks = _ticks_to_leave_saturation(TorqueLoop(design), limit)
     assert fused_ticks <= 5  # within a few milliseconds
     # the same scenario without anti-windup stays saturated far longer: the test can fail
@@ -282,7 +283,7 @@ def test_anti_windup_leaves_saturation_promptly_when_the_error_reverses() -> Non
 
 
 def test_reset_clears_the_loop() -> None:
-    loop = TorqueLoop(SmithPredictorDesign.build(_toy_plant(), delay_ticks=2))
+    loop = TorqueLoop(build_design(_toy_plant(), delay_ticks=2))
     first = [loop.update(r, t).copy() for r, t in _random_inputs(50, 9)]
     loop.reset()
     again = [loop.update(r, t).copy() for r, t in _random_inputs(50, 9)]
@@ -300,7 +301,9 @@ def test_design_margins_are_finite_for_the_default_design() -> None:
         assert value is not None and math.isfinite(value), key
     # cross-check the phase margin on a dense frequency grid of C * P_hat
     f = np.logspace(0, math.log10(499.0), 200_000)
-    loop = _freq_response(design.controller, f) * _freq_response(design.plant_estimate, f)
+    loop = _freq_response(as_lti(design.controller), f) * _freq_response(
+        as_lti(design.plant_estimate), f
+    )
     i = int(np.nonzero(np.abs(loop) < 1.0)[0][0])
     assert f[i] == pytest.approx(m["crossover_hz"], rel=0.01)
     pm = 180.0 + math.degrees(float(np.unwrap(np.angle(loop))[i]))

@@ -34,11 +34,13 @@ import numpy as np
 import pytest
 
 from controller.cli import main as cli_main
+from controller.commands import CommandKind
 from controller.control.safety import Fault, SafetyState
 from controller.control.station import CHANNEL_INDEX, channel_slice
 from controller.control.tick import Mode
 from controller.device import N_JOINTS, ROM_MAX_RAD, ROM_MIN_RAD
-from controller.rt.link import Ack, AckStatus, CommandKind, LinkClient, segment_path
+from controller.process import create_process
+from controller.rt.link import Ack, AckStatus, LinkClient, segment_path
 from controller.rt.runtime import (
     PERIOD_NS,
     ControllerProcess,
@@ -46,6 +48,7 @@ from controller.rt.runtime import (
     RuntimeOptions,
     TimingStats,
 )
+from controller.sim.design import sim_design
 
 REPO = Path(__file__).resolve().parents[3]
 PREFIX = f"rt{os.getpid()}"
@@ -890,7 +893,7 @@ def test_runtime_options_are_checked_up_front(kwargs: dict[str, object], text: s
 @pytest.fixture
 def in_process() -> Iterator[ControllerProcess]:
     station = f"{PREFIX}-inproc"
-    proc = ControllerProcess.create(RuntimeOptions(station=station, realtime=False, spin_us=100))
+    proc = create_process(RuntimeOptions(station=station, realtime=False, spin_us=100))
     # Without SCHED_FIFO in the busy test process, 20 late ticks in a row can happen; these
     # tests are about the loop's bookkeeping, not the overrun trip.
     safety = proc.station.safety
@@ -948,13 +951,13 @@ def test_the_sim_overrun_streak_is_for_the_simulated_backend_only() -> None:
     with pytest.raises(ValueError, match="1 <= sim_overrun_streak <= 1000"):
         RuntimeOptions(station="t1", sim_overrun_streak=0)
     assert RuntimeOptions(station="t1", sim_overrun_streak=500).sim_overrun_streak == 500
-    assert build_station(500).safety.limits.overrun_streak == 500
-    assert build_station().safety.limits.overrun_streak == 20
+    assert build_station(sim_design(), 500).safety.limits.overrun_streak == 500
+    assert build_station(sim_design()).safety.limits.overrun_streak == 20
     with pytest.raises(ValueError, match="allowed only with the simulated backend"):
         RuntimeOptions(
             station="t1", backend="daq", daq_config="x.toml", sim_heartbeat_timeout_s=0.5
         )
     with pytest.raises(ValueError, match="sim_heartbeat_timeout_s"):
         RuntimeOptions(station="t1", sim_heartbeat_timeout_s=2.0)
-    assert build_station(None, 0.5).safety.limits.heartbeat_timeout_s == 0.5
-    assert build_station().safety.limits.heartbeat_timeout_s == 0.1
+    assert build_station(sim_design(), None, 0.5).safety.limits.heartbeat_timeout_s == 0.5
+    assert build_station(sim_design()).safety.limits.heartbeat_timeout_s == 0.1

@@ -17,8 +17,8 @@ from controller import device
 from controller.backend import ActuatorCommand, SensorFrame
 from controller.control.model import ExoModel
 from controller.control.tick import Controller, Mode
-from controller.design.bench import default_design
 from controller.device import DT_S, N_JOINTS, ROM_MAX_RAD, ROM_MIN_RAD
+from controller.sim.design import sim_design
 from controller.sim.runner import build_simulation
 from controller.sim.simulator import END_STOP_MARGIN_RAD, END_STOP_STIFFNESS_NM_PER_RAD, SimBackend
 
@@ -34,7 +34,7 @@ class Rig:
         self, q0_rad: np.ndarray = Q0, *, mode: Mode = Mode.ZERO_IMPEDANCE, seed: int = 0
     ) -> None:
         self.backend = SimBackend(ExoModel(0.30, 0.22), q0_rad=q0_rad, seed=seed)
-        self.controller = Controller(ExoModel(0.30, 0.22), default_design())
+        self.controller = Controller(ExoModel(0.30, 0.22), sim_design())
         self.frame = SensorFrame()
         self.command = ActuatorCommand(power_enable=True)
         self.step()  # one tick in OFF initialises the filters from real sensor values

@@ -29,8 +29,9 @@ from typing import Any
 import pytest
 from sqlalchemy import select
 
+from controller.commands import CommandKind
 from controller.control.safety import SafetyLimits
-from controller.rt.link import Ack, AckStatus, CommandKind
+from controller.rt.link import Ack, AckStatus
 from server.core.config import Settings
 from server.db.models import AuditEntry, Patient, Trial
 from server.domain import audit

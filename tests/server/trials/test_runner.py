@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.commands import CommandKind
 from controller.control.safety import SafetyLimits
 from controller.protocols.protocol import Block, Protocol, compile_protocol
-from controller.rt.link import Ack, CommandKind, LinkClient
+from controller.rt.link import Ack, LinkClient
 from server.trials.recording import read_recording
 from server.trials.runner import TrialRunner, TrialStartError
 

@@ -1,6 +1,6 @@
 """The role x route matrix of docs/api-roles.md, generated from the OpenAPI document.
 
-``python -m server.api.roles_doc > docs/api-roles.md`` rewrites the file; a test checks that
+``python -m server.roles_doc > docs/api-roles.md`` rewrites the file; a test checks that
 the file is what this module generates and walks the same matrix against the live app.
 """
 
@@ -17,8 +17,8 @@ _METHODS = ("get", "post", "put", "patch", "delete")
 
 _HEADER = """# API roles: who may call what
 
-Generated from the OpenAPI document by `server/api/roles_doc.py`
-(`python -m server.api.roles_doc > docs/api-roles.md`); `tests/server/test_roles.py` checks that
+Generated from the OpenAPI document by `server/roles_doc.py`
+(`python -m server.roles_doc > docs/api-roles.md`); `tests/server/test_roles.py` checks that
 this file is current and calls every route with every role. Roles include the ones before them:
 viewer < operator < clinician < admin.
 
