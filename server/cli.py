@@ -404,10 +404,12 @@ def _user(args: argparse.Namespace) -> int:
 
 def _archive_anchor(path: Path) -> Anchor:
     """The audit head that an export archive (``manifest.json``) or a session bundle
-    (``session.json``) recorded, as an anchor."""
+    (``sourcedata/session.json``; ``session.json`` in bundles before issue 14) recorded, as an
+    anchor."""
     import json
     import zipfile
 
+    from server.bids import SESSION_JSON
     from server.domain.anchor import Anchor
     from server.portable import MANIFEST_NAME, PortableError, read_manifest
 
@@ -424,8 +426,9 @@ def _archive_anchor(path: Path) -> Anchor:
                     "limpact export",
                     str(path),
                 )
-            if "session.json" in names:
-                head = json.loads(zf.read("session.json")).get("audit")
+            record = next((n for n in (SESSION_JSON, "session.json") if n in names), None)
+            if record is not None:
+                head = json.loads(zf.read(record)).get("audit")
                 if (
                     isinstance(head, dict)
                     and isinstance(head.get("head_seq"), int)
@@ -435,13 +438,13 @@ def _archive_anchor(path: Path) -> Anchor:
                     return Anchor(
                         head["head_seq"], head["head_hash"], head["at"], "session export", str(path)
                     )
-                raise ValueError(f"{where}: its session.json names no audit head (an older bundle)")
+                raise ValueError(f"{where}: its {record} names no audit head (an older bundle)")
     except (OSError, zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{where} cannot be read: {exc}") from None
     except PortableError as exc:
         raise ValueError(f"{where}: {exc}") from None
     raise ValueError(
-        f"{where} has neither {MANIFEST_NAME} nor session.json; allowed: an archive of limpact "
+        f"{where} has neither {MANIFEST_NAME} nor {SESSION_JSON}; allowed: an archive of limpact "
         "export or a session bundle"
     )
 

@@ -2,10 +2,11 @@
 (:func:`server.bids.export_session`), audit it.
 
 Trials without a readable recording (refused, or lost) are left out of the bundle and listed
-in ``session.json`` with their status and reason. Event onsets are shifted to the recording's
-time: the recording starts when the trial is armed, the program a few ticks later, at the
-first RUNNING sample. ``session.json`` also names the audit chain's head (seq, hash, time) as the
-export read it, an anchor of the chain kept wherever the bundle goes.
+in ``sourcedata/session.json`` with their status and reason. Event onsets are shifted to the
+recording's time: the recording starts when the trial is armed, the program a few ticks later,
+at the first RUNNING sample. ``session.json`` also names the audit chain's head (seq, hash,
+time) as the export read it, an anchor of the chain kept wherever the bundle goes. The
+dataset's Authors are the session's operator and the exporting user (their account names).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 from sqlalchemy import select
 
 from controller.safety import SafetyState
-from server.bids import ExportTrial, export_session
+from server.bids import ExportTrial, bids_label, export_session
 from server.core.errors import ConflictError
 from server.crud.sessions import get_session
 from server.db.models import (
@@ -46,6 +47,23 @@ def _program_offset_s(path: Path) -> float:
         return 0.0
     running = np.flatnonzero(state == int(SafetyState.RUNNING))
     return float(running[0]) / 1000.0 if running.size else 0.0
+
+
+def _task_description(protocol: Protocol | None) -> str:
+    """The protocol's description, else what its blocks play (``torque_prbs on q4, ...``)."""
+    if protocol is None:
+        return ""
+    if protocol.description.strip():
+        return protocol.description.strip()
+    blocks = (protocol.body or {}).get("blocks") or []
+    parts = [
+        f"{b.get('kind', 'block')} on {', '.join(map(str, b.get('joints') or [])) or 'no joint'}"
+        for b in blocks
+        if isinstance(b, dict)
+    ]
+    if not parts:
+        return ""
+    return f"protocol {protocol.name!r} v{protocol.version}: " + "; ".join(parts)
 
 
 def export_session_bundle(
@@ -145,6 +163,7 @@ def export_session_bundle(
                                 for e in (t.events or [])
                             ],
                             metadata=meta,
+                            task_description=_task_description(p),
                         )
                     )
             trial_meta.append(meta)
@@ -211,7 +230,8 @@ def export_session_bundle(
         }
         code, sid = patient.code, clinical.id
         participant = {"sex": patient.sex, "year_of_birth": patient.birth_year}
-    from server.bids import bids_label
+        # who recorded the session and who exported it: the console knows them by account
+        authors = [operator.username if operator else "", actor.username]
 
     out = Path(out_dir) / f"sub-{bids_label(code)}_ses-{bids_label(sid)}.zip"
     summary = export_session(
@@ -221,6 +241,7 @@ def export_session_bundle(
         trials=export_trials,
         session_metadata=metadata,
         participant=participant,
+        authors=authors,
         csv=csv,
         progress=progress,
     )

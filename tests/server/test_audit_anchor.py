@@ -287,7 +287,7 @@ def test_an_export_manifest_and_a_session_bundle_serve_as_anchors(
         bundle.write_bytes(r.content)
     app.state.services.db.close()
     with zipfile.ZipFile(bundle) as zf:
-        bundle_head = json.loads(zf.read("session.json"))["audit"]
+        bundle_head = json.loads(zf.read("sourcedata/session.json"))["audit"]
     archive = tmp_path / "export.zip"
     r = limpact_here(settings, "export", "--out", str(archive))
     assert r.returncode == 0, r.stderr
@@ -415,3 +415,22 @@ def test_limpact_serve_anchors_at_start_and_on_sigterm(
     lines = _lines(anchor)
     assert [a["why"] for a in lines] == ["server.start", "server.stop"]
     assert lines[1]["seq"] >= lines[0]["seq"] > 0
+
+
+def test_a_session_bundle_from_before_issue_14_still_serves_as_an_anchor(tmp_path: Path) -> None:
+    """Bundles kept session.json at their root before they were valid BIDS; now it is in
+    sourcedata/. Both are read; a bundle with neither is refused, naming the new place."""
+    from server.cli import _archive_anchor
+
+    head = {"head_seq": 7, "head_hash": "ab" * 32, "at": "2026-12-01T10:00:00+00:00"}
+    for member in ("session.json", "sourcedata/session.json"):
+        path = tmp_path / f"{member.replace('/', '_')}.zip"
+        with zipfile.ZipFile(path, "w") as zf:
+            zf.writestr(member, json.dumps({"audit": head}))
+        a = _archive_anchor(path)
+        assert (a.seq, a.head_hash, a.at, a.why) == (7, "ab" * 32, head["at"], "session export")
+    empty = tmp_path / "empty.zip"
+    with zipfile.ZipFile(empty, "w") as zf:
+        zf.writestr("README", "")
+    with pytest.raises(ValueError, match=r"nor sourcedata/session\.json"):
+        _archive_anchor(empty)

@@ -228,10 +228,21 @@ def test_bids_bundle_layout_and_contents(tmp_path: Path) -> None:
     original = read_recording(rec_path)
     np.testing.assert_array_equal(table.column("tick").to_numpy(), original.ticks)
     np.testing.assert_array_equal(table.column("q_q2").to_numpy(), original.channels["q_q2"])
+    # with each column's unit and the sampling rate in its metadata
+    smeta = table.schema.metadata
+    assert smeta[b"sampling_frequency_hz"] == b"1000"
+    assert json.loads(smeta[b"units"])["q_q2"] == "rad" == original.units["q_q2"]
+    assert table.schema.field("tau_meas_q1").metadata[b"unit"] == b"N m"
+    assert table.schema.field("utc_s").metadata[b"unit"] == b"s"
+    assert smeta[b"trial_id"] == b"fake"
     assert any(n.endswith("_recording.csv") for n in names)
     # the manifest checks out
+    listed = set()
     for line in z.read("MANIFEST.sha256").decode().splitlines():
         digest, name = line.split("  ", 1)
         assert hashlib.sha256(z.read(name)).hexdigest() == digest
-    assert json.loads(z.read("session.json"))["operator"] == "op1"
+        listed.add(name)
+    assert listed == names - {"MANIFEST.sha256"}
+    assert z.read(".bidsignore") == b"MANIFEST.sha256\n"
+    assert json.loads(z.read("sourcedata/session.json"))["operator"] == "op1"
     assert json.loads(z.read("dataset_description.json"))["BIDSVersion"]
