@@ -1,12 +1,13 @@
 """A session's export: gather its record and trials from the database, write the bundle
 (:func:`server.bids.export_session`), audit it.
 
-Trials without a readable recording (refused, or lost) are left out of the bundle and listed
-in ``sourcedata/session.json`` with their status and reason. Event onsets are shifted to the
-recording's time: the recording starts when the trial is armed, the program a few ticks later,
-at the first RUNNING sample. ``session.json`` also names the audit chain's head (seq, hash,
-time) as the export read it, an anchor of the chain kept wherever the bundle goes. The
-dataset's Authors are the session's operator and the exporting user (their account names).
+Trials without a readable recording (refused, or lost) or with an empty one (BIDS allows no
+empty data file) are left out of the bundle and listed in ``sourcedata/session.json`` with
+their status and reason. Event onsets are shifted to the recording's time: the recording
+starts when the trial is armed, the program a few ticks later, at the first RUNNING sample.
+``session.json`` also names the audit chain's head (seq, hash, time) as the export read it, an
+anchor of the chain kept wherever the bundle goes. The dataset's Authors are the session's
+operator and the exporting user (their account names).
 """
 
 from __future__ import annotations
@@ -39,11 +40,14 @@ from server.recording import read_recording
 __all__ = ["export_session_bundle"]
 
 
-def _program_offset_s(path: Path) -> float:
-    """Time from the recording's first sample to the program's first (RUNNING) sample."""
+def _program_offset_s(path: Path) -> float | None:
+    """Time from the recording's first sample to the program's first (RUNNING) sample; None
+    for a recording without samples."""
     rec = read_recording(path)
+    if rec.n_samples == 0:
+        return None
     state = rec.channels.get("safety_state")
-    if state is None or rec.n_samples == 0:
+    if state is None:
         return 0.0
     running = np.flatnonzero(state == int(SafetyState.RUNNING))
     return float(running[0]) / 1000.0 if running.size else 0.0
@@ -150,8 +154,12 @@ def export_session_bundle(
                 try:
                     offset = _program_offset_s(path)
                 except Exception as exc:  # unreadable: listed, not exported
+                    offset = None
                     meta["export_error"] = f"the recording cannot be read: {exc}"
                 else:
+                    if offset is None:  # empty: listed, not exported (BIDS's EMPTY_FILE)
+                        meta["export_error"] = "the recording has no samples"
+                if offset is not None:
                     meta["in_bundle"] = True
                     export_trials.append(
                         ExportTrial(

@@ -17,14 +17,17 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
 from controller.station import CHANNELS
 from server.bids import MANIFEST_NAME, SESSION_JSON, ExportTrial, export_session
 from server.core.config import Settings
-from server.db.models import Protocol
+from server.db.models import Protocol, Trial
 from server.exports import _task_description
+from server.recording import TrialRecorder
+from tests.server.conftest import Api
 from tests.server.test_protocols_api import PRBS
 from tests.server.test_recording import _fake_recording
 from tests.server.test_trials_api import _finish, _protocol, _ready_session, _start, live_stack
@@ -200,3 +203,51 @@ def test_a_protocol_without_a_description_is_described_by_its_blocks() -> None:
     bare.description = "  torque PRBS on the elbow "
     assert _task_description(bare) == "torque PRBS on the elbow"
     assert _task_description(None) == ""
+
+
+def test_a_trial_with_an_empty_recording_is_listed_not_exported(api: Api, tmp_path: Path) -> None:
+    """BIDS allows no empty _motion.tsv (EMPTY_FILE): a trial stopped before its first sample
+    is in sourcedata/session.json with the reason, not in the dataset, which stays valid."""
+    s = api.session()
+    p = _protocol(api, PRBS)
+    data = Path(api.services.settings.data_dir)
+    silent = data / "recordings" / s["id"] / "empty.arrows"
+    TrialRecorder(_Silent(), silent, "empty").stop()
+    full = data / "recordings" / s["id"] / "full.arrows"
+    shutil.copy(_fake_recording(tmp_path), full)
+    operator = api.user("operator")
+    with api.services.db.writer() as db:
+        for run, path in ((1, silent), (2, full)):
+            db.add(
+                Trial(
+                    session_id=s["id"],
+                    protocol_id=p["id"],
+                    run=run,
+                    status="aborted" if run == 1 else "completed",
+                    started_by=operator.id,
+                    mode="torque",
+                    limits={},
+                    n_samples=2500,
+                    recording_path=str(path.relative_to(data)),
+                )
+            )
+        db.commit()
+    r = api.client.post(
+        f"/api/v1/sessions/{s['id']}/export", json={}, headers=api.as_role("clinician")
+    )
+    assert r.status_code == 200, r.text
+    root = tmp_path / "bundle"
+    with zipfile.ZipFile(io.BytesIO(r.content)) as zf:
+        zf.extractall(root)
+    trials = {t["run"]: t for t in json.loads((root / SESSION_JSON).read_text())["trials"]}
+    assert not trials[1]["in_bundle"] and "no samples" in trials[1]["export_error"]
+    assert trials[2]["in_bundle"]
+    assert [m.name.split("_run-")[1] for m in root.rglob("*_motion.tsv")] == ["2_motion.tsv"]
+    assert _by_severity(validate(root), "error") == []
+
+
+class _Silent:
+    channel_names = tuple(n for n, _ in CHANNELS)
+
+    def read_since(self, tick: int) -> tuple[np.ndarray, np.ndarray, int]:
+        return np.empty(0, dtype=np.int64), np.empty((0, len(self.channel_names))), 0
