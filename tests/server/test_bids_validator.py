@@ -148,7 +148,6 @@ def test_the_bundle_keeps_its_record_manifest_and_metadata(
     assert meta["Manufacturer"] and meta["ManufacturersModelName"].startswith("LIMPACT")
     assert meta["TaskDescription"] == PRBS["description"]
     assert meta["JNTANGChannelCount"] + meta["MISCChannelCount"] == meta["MotionChannelCount"]
-    assert 900 < meta["SamplingFrequencyEffective"] < 1100
     # the Parquet: every recorded channel with its unit, and the sampling rate
     (parquet,) = root.rglob("*_recording.parquet")
     schema = pq.read_schema(parquet)
@@ -160,6 +159,9 @@ def test_the_bundle_keeps_its_record_manifest_and_metadata(
     for name in schema.names:
         assert (schema.field(name).metadata or {})[b"unit"].decode() == units[name]
     table = pq.read_table(parquet)
+    utc = table.column("utc_s").to_numpy()
+    effective = (table.num_rows - 1) / (utc[-1] - utc[0])  # below 1000 if the loop fell behind
+    assert meta["SamplingFrequencyEffective"] == pytest.approx(effective, abs=1e-3)
     assert table.num_rows == got["trial"]["samples_recorded"]
     digest = hashlib.sha256(parquet.read_bytes()).hexdigest()
     assert f"{digest}  {parquet.relative_to(root)}" in manifest
