@@ -221,7 +221,6 @@ def _events_json() -> dict[str, Any]:
         "StimulusPresentation": {
             "SoftwareName": "LIMPACT controller",
             "SoftwareVersion": __version__,
-            "Code": "the protocol in the run's _motion.json (LIMPACT.protocol.body)",
         },
     }
 
