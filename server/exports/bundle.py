@@ -1,11 +1,13 @@
 """A session's export: gather its record and trials from the database, write the bundle
 (:func:`server.exports.bids.export_session`), audit it.
 
-Trials without a readable recording (refused, or lost) are left out of the bundle and listed
-in ``session.json`` with their status and reason. Event onsets are shifted to the recording's
-time: the recording starts when the trial is armed, the program a few ticks later, at the
-first RUNNING sample. ``session.json`` also names the audit chain's head (seq, hash, time) as the
-export read it, an anchor of the chain kept wherever the bundle goes.
+Trials without a readable recording (refused, or lost) or with an empty one (BIDS allows no
+empty data file) are left out of the bundle and listed in ``sourcedata/session.json`` with
+their status and reason. Event onsets are shifted to the recording's time: the recording
+starts when the trial is armed, the program a few ticks later, at the first RUNNING sample.
+``session.json`` also names the audit chain's head (seq, hash, time) as the export read it, an
+anchor of the chain kept wherever the bundle goes. The dataset's Authors are the session's
+operator and the exporting user (their account names).
 """
 
 from __future__ import annotations
@@ -32,20 +34,40 @@ from server.db.models import (
     utcnow,
 )
 from server.domain import audit
-from server.exports.bids import ExportTrial, export_session
+from server.exports.bids import ExportTrial, bids_label, export_session
 from server.trials.recording import read_recording
 
 __all__ = ["export_session_bundle"]
 
 
-def _program_offset_s(path: Path) -> float:
-    """Time from the recording's first sample to the program's first (RUNNING) sample."""
+def _program_offset_s(path: Path) -> float | None:
+    """Time from the recording's first sample to the program's first (RUNNING) sample; None
+    for a recording without samples."""
     rec = read_recording(path)
+    if rec.n_samples == 0:
+        return None
     state = rec.channels.get("safety_state")
-    if state is None or rec.n_samples == 0:
+    if state is None:
         return 0.0
     running = np.flatnonzero(state == int(SafetyState.RUNNING))
     return float(running[0]) / 1000.0 if running.size else 0.0
+
+
+def _task_description(protocol: Protocol | None) -> str:
+    """The protocol's description, else what its blocks play (``torque_prbs on q4, ...``)."""
+    if protocol is None:
+        return ""
+    if protocol.description.strip():
+        return protocol.description.strip()
+    blocks = (protocol.body or {}).get("blocks") or []
+    parts = [
+        f"{b.get('kind', 'block')} on {', '.join(map(str, b.get('joints') or [])) or 'no joint'}"
+        for b in blocks
+        if isinstance(b, dict)
+    ]
+    if not parts:
+        return ""
+    return f"protocol {protocol.name!r} v{protocol.version}: " + "; ".join(parts)
 
 
 def export_session_bundle(
@@ -132,8 +154,12 @@ def export_session_bundle(
                 try:
                     offset = _program_offset_s(path)
                 except Exception as exc:  # unreadable: listed, not exported
+                    offset = None
                     meta["export_error"] = f"the recording cannot be read: {exc}"
                 else:
+                    if offset is None:  # empty: listed, not exported (BIDS's EMPTY_FILE)
+                        meta["export_error"] = "the recording has no samples"
+                if offset is not None:
                     meta["in_bundle"] = True
                     export_trials.append(
                         ExportTrial(
@@ -145,6 +171,7 @@ def export_session_bundle(
                                 for e in (t.events or [])
                             ],
                             metadata=meta,
+                            task_description=_task_description(p),
                         )
                     )
             trial_meta.append(meta)
@@ -211,7 +238,8 @@ def export_session_bundle(
         }
         code, sid = patient.code, clinical.id
         participant = {"sex": patient.sex, "year_of_birth": patient.birth_year}
-    from server.exports.bids import bids_label
+        # who recorded the session and who exported it: the console knows them by account
+        authors = [operator.username if operator else "", actor.username]
 
     out = Path(out_dir) / f"sub-{bids_label(code)}_ses-{bids_label(sid)}.zip"
     summary = export_session(
@@ -221,6 +249,7 @@ def export_session_bundle(
         trials=export_trials,
         session_metadata=metadata,
         participant=participant,
+        authors=authors,
         csv=csv,
         progress=progress,
     )
