@@ -410,8 +410,8 @@ def _archive_anchor(path: Path) -> Anchor:
     import json
     import zipfile
 
-    from server.bids import SESSION_JSON
     from server.domain.anchor import Anchor
+    from server.exports.bids import SESSION_JSON
     from server.exports.portable import MANIFEST_NAME, PortableError, read_manifest
 
     where = f"--anchor-from {str(path)!r}"
