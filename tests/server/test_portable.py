@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import secrets
 import shutil
 import struct
 import sys
@@ -22,13 +21,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sqlalchemy import create_engine, select, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import select
 
 from controller.station import CHANNELS
 from server.core.security import Passwords
-from server.db.engine import Database, make_engine
-from server.db.migrate import upgrade
+from server.db.engine import Database
 from server.db.models import AuditEntry, Base, Protocol, Trial, User, utcnow
 from server.domain import audit
 from server.domain.checklists import DON_TEMPLATE
@@ -41,7 +38,14 @@ from server.portable import (
     import_archive,
 )
 from server.recording import TrialRecorder
-from tests.server.conftest import FIT, PG_URL, Api, _empty_postgres, _pg
+from tests.server.conftest import (
+    FIT,
+    PG,
+    Api,
+    _empty_postgres,
+    drop_postgres_database,
+    new_postgres_database,
+)
 
 NAMES = [n for n, _ in CHANNELS]
 TARGET_KEY = audit.audit_key("target-installation-secret-" + "x" * 20)
@@ -51,21 +55,11 @@ TARGET_KEY = audit.audit_key("target-installation-secret-" + "x" * 20)
 
 
 @pytest.fixture(scope="session")
-def postgres_target_base() -> Iterator[str]:
+def postgres_target_base(postgres_server: str) -> Iterator[str]:
     """A second PostgreSQL database (the target of an import), migrated, for the session."""
-    assert PG_URL
-    admin = create_engine(_pg(PG_URL), isolation_level="AUTOCOMMIT")
-    name = f"limpact_test_{secrets.token_hex(4)}_target"
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    url = make_url(_pg(PG_URL)).set(database=name).render_as_string(hide_password=False)
-    engine = make_engine(url)
-    upgrade(engine)
-    engine.dispose()
+    url = new_postgres_database(postgres_server, "_target")
     yield url
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    drop_postgres_database(postgres_server, url)
 
 
 @pytest.fixture
@@ -336,9 +330,9 @@ def test_round_trip_copies_every_row_and_every_recording_byte(
 @pytest.fixture
 def other_kind(db_url: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Database]:
     """An empty database of the other kind (SQLite for a PostgreSQL source, and back); where
-    no PostgreSQL is configured (the README's test command alone), a second SQLite file: the
-    archive still has to move between two databases (.ci/run configures PostgreSQL)."""
-    if db_url.startswith("sqlite") and PG_URL:
+    there is no PostgreSQL (no LIMPACT_TEST_POSTGRES_URL and no server binaries: tests/server/
+    conftest.py), a second SQLite file: the archive still has to move between two databases."""
+    if db_url.startswith("sqlite") and PG.kind != "none":
         url: str = request.getfixturevalue("postgres_target_base")
         _empty_postgres(url)
     else:
