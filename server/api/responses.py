@@ -4,17 +4,24 @@ from __future__ import annotations
 
 from typing import Any
 
-from server.schemas.common import Message
+from server.schemas.common import HTTPValidationError, Message
 
 __all__ = [
     "AUTH",
+    "BINARY",
     "CONFLICT",
     "FOREIGN_ORIGIN",
+    "INVALID",
     "NOT_FOUND",
     "RATE_LIMITED",
     "UNAVAILABLE",
+    "invalid",
     "responses",
+    "zip_file",
 ]
+
+#: The schema of a response body that is a file (a zip): bytes, not JSON.
+BINARY: dict[str, Any] = {"type": "string", "format": "binary"}
 
 
 def _msg(description: str) -> dict[str, Any]:
@@ -43,6 +50,22 @@ RATE_LIMITED: dict[int | str, dict[str, Any]] = {
 FOREIGN_ORIGIN: dict[int | str, dict[str, Any]] = {
     403: _msg("Refused: a browser request from another origin (Origin, Sec-Fetch-Site)")
 }
+
+
+def invalid(description: str) -> dict[int | str, dict[str, Any]]:
+    """A 422 with the app's error body (:class:`~server.schemas.common.HTTPValidationError`:
+    every item has ``field``), described for the route."""
+    return {422: {"model": HTTPValidationError, "description": description}}
+
+
+#: The 422 of a route that says nothing more about it (server/api/routing.py adds it to every
+#: route that takes parameters or a body, as FastAPI would, but with the app's error body).
+INVALID = invalid("Validation Error: every problem, with its field path")
+
+
+def zip_file(description: str) -> dict[int | str, dict[str, Any]]:
+    """A 200 whose body is a zip file (a download)."""
+    return {200: {"description": description, "content": {"application/zip": {"schema": BINARY}}}}
 
 
 def responses(*parts: dict[int | str, dict[str, Any]]) -> dict[int | str, dict[str, Any]]:

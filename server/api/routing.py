@@ -43,12 +43,14 @@ from typing import Any, TypeVar, overload
 
 from fastapi import APIRouter, Request, Response, params
 from fastapi.dependencies.models import Dependant
+from fastapi.dependencies.utils import get_flat_params
 from fastapi.routing import APIRoute
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import authenticate_before_body, get_principal_now, required_role
 from server.api.limits import TOO_LARGE, parse_json_body
+from server.api.responses import INVALID
 from server.core.roles import Role
 from server.db.engine import READ_CACHE, READS_NEVER_WAIT
 from server.db.models import User
@@ -176,12 +178,19 @@ class WorkerThreadRoute(APIRoute):
     body nobody will look at: FastAPI itself reads and parses the body before it solves any
     dependency), then parses a JSON body with :func:`~server.api.limits.parse_json_body`
     (bounded cost; NaN, Infinity, lone surrogates refused with the field path). Its OpenAPI
-    operation lists the 413 of :class:`~server.api.limits.BodyLimitMiddleware`."""
+    operation lists the 413 of :class:`~server.api.limits.BodyLimitMiddleware`, and a route
+    that takes parameters or a body lists its 422 with the app's error body
+    (:data:`~server.api.responses.INVALID`, unless the route describes its own) where FastAPI
+    would list its own error schema, which lacks ``field``."""
 
     def __init__(self, path: str, endpoint: Callable[..., Any], **kwargs: Any) -> None:
         super().__init__(path, on_worker_thread(endpoint), **kwargs)
         if self.body_field is not None:
             self.responses = {**self.responses, **TOO_LARGE}
+        if (self.body_field is not None or get_flat_params(self.dependant)) and not any(
+            code in self.responses for code in (422, "422", "4XX", "default")
+        ):
+            self.responses = {**self.responses, **INVALID}
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict, StringConstraints, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 __all__ = [
     "NO_CONTROL_CHARS",
+    "HTTPValidationError",
     "Message",
     "Name",
     "NoNullUpdate",
@@ -15,6 +16,7 @@ __all__ = [
     "ShortText",
     "Text",
     "Username",
+    "ValidationError",
 ]
 
 #: Text without control characters other than tab, newline and carriage return (a NUL byte
@@ -37,6 +39,57 @@ class Message(BaseModel):
     """An error or a plain answer: ``{"detail": "..."}``."""
 
     detail: str
+
+
+def _no_default(schema: dict[str, Any]) -> None:
+    schema.pop("default", None)  # a key left out of the answer, not a null in it
+
+
+# A response schema only: the 422 handlers (server/api/errors.py) write the items as dicts, and
+# schemathesis checks them against this. Named as FastAPI names its own, so that the OpenAPI
+# document keeps the component names ``ValidationError`` and ``HTTPValidationError``.
+class ValidationError(BaseModel):
+    """One problem of a 422: FastAPI's item (``loc``, ``msg``, ``type``, ``input``, ``ctx``)
+    plus ``field``, the dotted path."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "loc": ["body", "body_mass_kg"],
+                    "field": "body.body_mass_kg",
+                    "msg": "Input should be less than or equal to 200",
+                    "type": "less_than_equal",
+                    "input": 500,
+                    "ctx": {"le": 200.0},
+                }
+            ]
+        }
+    )
+
+    loc: list[str | int] = Field(title="Location", description="where: the path of the value")
+    msg: str = Field(title="Message")
+    type: str = Field(title="Error Type")
+    field: str = Field(description="``loc`` as a dotted path: body.blocks.0.amplitude_deg")
+    input: Any = Field(
+        default=None,
+        description="the rejected value, echoed bounded (2 levels, 10 items, 200 characters); "
+        "absent where there is none",
+        json_schema_extra=_no_default,
+    )
+    ctx: dict[str, Any] = Field(
+        default_factory=dict,
+        title="Context",
+        description="the bound that was broken ({'le': 200.0}; a protocol's {'allowed': ...}); "
+        "absent where there is none",
+    )
+
+
+class HTTPValidationError(BaseModel):
+    """The body of every 422: one item per problem, at most 100 (a last item says how many
+    more were left out)."""
+
+    detail: list[ValidationError]
 
 
 class NoNullUpdate(BaseModel):

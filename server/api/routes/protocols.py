@@ -4,12 +4,12 @@ version), validate and dry-run them."""
 from __future__ import annotations
 
 import uuid
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import Query, Response
 
 from server.api.deps import OperatorUser, ServicesDep, SessionDep, ViewerUser
-from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, invalid, responses
 from server.api.routing import api_router
 from server.core.errors import ConflictError, NotFoundError
 from server.crud import fits as fits_crud
@@ -32,11 +32,7 @@ __all__ = ["router"]
 
 router = api_router(prefix="/protocols", tags=["protocols"], responses=responses(AUTH, UNAVAILABLE))
 
-_INVALID: dict[int | str, dict[str, Any]] = {
-    422: {
-        "description": "The protocol has problems: every one, with field, value and allowed range"
-    }
-}
+_INVALID = invalid("The protocol has problems: every one, with field, value and allowed range")
 
 
 @router.get("", response_model=ProtocolsPublic, summary="List protocol versions")
@@ -127,7 +123,11 @@ def get_protocol(protocol_id: uuid.UUID, session: SessionDep, _: ViewerUser) -> 
 @router.put(
     "/{protocol_id:uuid}",
     response_model=ProtocolPublic,
-    responses=responses(NOT_FOUND, _INVALID, {201: {"description": "stored as a new version"}}),
+    responses=responses(
+        NOT_FOUND,
+        _INVALID,
+        {201: {"model": ProtocolPublic, "description": "stored as a new version"}},
+    ),
     summary="Edit a version (in place if it has never run, else as a new version: 201)",
 )
 def update_protocol(

@@ -13,7 +13,15 @@ from fastapi.responses import FileResponse
 from sqlalchemy import func, select
 
 from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
-from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
+from server.api.responses import (
+    AUTH,
+    CONFLICT,
+    NOT_FOUND,
+    UNAVAILABLE,
+    invalid,
+    responses,
+    zip_file,
+)
 from server.api.routing import api_router
 from server.core.errors import ConflictError, InvalidError, NotFoundError
 from server.crud import sessions as sessions_crud
@@ -65,7 +73,7 @@ def _trial(session: SessionDep, trial_id: uuid.UUID) -> Trial:
     responses=responses(
         NOT_FOUND,
         CONFLICT,
-        {422: {"description": "The protocol breaks the patient's limits (every problem)"}},
+        invalid("The protocol breaks the patient's limits (every problem), or a bad request"),
     ),
     summary="Start a trial of a protocol version (interlocks: fit, don checklist, controller)",
 )
@@ -149,7 +157,7 @@ def abort_trial(
     responses=responses(
         NOT_FOUND,
         CONFLICT,
-        {200: {"content": {"application/zip": {}}, "description": "the bundle (zip)"}},
+        zip_file("the bundle (zip)"),
     ),
     summary="Download the session as a BIDS-Motion bundle with Parquet and a SHA-256 manifest",
 )
@@ -182,10 +190,8 @@ def export_session(
     "/exports/database",
     response_class=FileResponse,
     responses=responses(
-        {
-            200: {"content": {"application/zip": {}}, "description": "the archive (zip)"},
-            422: {"description": "An unknown patient code"},
-        },
+        zip_file("the archive (zip)"),
+        invalid("An unknown patient code, or a bad request"),
     ),
     summary="Download a portable export of the database or of chosen patients (limpact import)",
 )
