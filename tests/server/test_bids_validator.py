@@ -29,8 +29,8 @@ from server.exports.bundle import _task_description
 from server.trials.recording import TrialRecorder
 from tests.server.conftest import Api
 from tests.server.test_protocols_api import PRBS
-from tests.server.trials.test_recording import _fake_recording
 from tests.server.test_trials_api import _finish, _protocol, _ready_session, _start, live_stack
+from tests.server.trials.test_recording import _fake_recording
 
 # The warnings the validator still gives, each for a fact the console does not hold (it may
 # never invent one). Anything else, or more of them, fails the test.
