@@ -1,8 +1,11 @@
 """The server's command line: ``limpact serve``, ``user ...``, ``audit verify``, ``export``,
 ``import``.
 
-``controller/cli.py`` forwards these top-level commands to :func:`main`; ``python -m server``
-runs it directly.
+Each command registers itself with the ``limpact`` dispatcher (:mod:`controller.cli`) as an
+entry point in the group ``limpact.commands`` (``pyproject.toml``), whose object is one of the
+:class:`~controller.cli.Command` below; ``python -m server`` runs them through :func:`main`.
+This module imports the standard library only: ``limpact --help`` imports it to list the
+commands, and what a command needs (FastAPI, SQLAlchemy, pydantic) is imported when it runs.
 
     limpact serve [--data-dir DIR] [--host H] [--port N] [--backend sim|daq] [--station NAME]
                   [--no-controller] [--controller-command CMD]
@@ -39,6 +42,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from controller.cli import Command, Parser, run
+
 if TYPE_CHECKING:
     from server.db.engine import Database
     from server.domain.anchor import Anchor
@@ -46,13 +51,7 @@ if TYPE_CHECKING:
     from server.schemas.status import ReadinessPublic
     from server.services import AppServices
 
-__all__ = ["main"]
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        sys.stderr.write(f"limpact: error: {message}\n")
-        raise SystemExit(2)
+__all__ = ["AUDIT", "COMMANDS", "EXPORT", "IMPORT", "SERVE", "USER", "main"]
 
 
 def _add_data_dir(p: argparse.ArgumentParser) -> None:
@@ -64,11 +63,7 @@ def _add_data_dir(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="limpact", description="LIMPACT clinical server")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    p = sub.add_parser("serve", help="run the server and supervise the controller")
+def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
     _add_data_dir(p)
     p.add_argument("--host", default=None, help="listen address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
@@ -89,8 +84,9 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--tls-key", type=Path, default=None, help="PEM private key of --tls-cert")
 
-    user = sub.add_parser("user", help="user accounts")
-    usub = user.add_subparsers(dest="user_command", required=True, parser_class=_Parser)
+
+def _add_user_arguments(user: argparse.ArgumentParser) -> None:
+    usub = user.add_subparsers(dest="user_command", required=True, parser_class=Parser)
     p = usub.add_parser("add", help="create a user (password from stdin or --password-file)")
     p.add_argument("name")
     p.add_argument("--role", required=True, help="viewer, operator, clinician or admin")
@@ -103,8 +99,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p = usub.add_parser("list", help="list the users")
     _add_data_dir(p)
 
-    audit = sub.add_parser("audit", help="the audit trail")
-    asub = audit.add_subparsers(dest="audit_command", required=True, parser_class=_Parser)
+
+def _add_audit_arguments(audit: argparse.ArgumentParser) -> None:
+    asub = audit.add_subparsers(dest="audit_command", required=True, parser_class=Parser)
     p = asub.add_parser(
         "verify",
         help="check the hash chain against its anchors; names every changed/removed/inserted "
@@ -140,9 +137,8 @@ def _build_parser() -> argparse.ArgumentParser:
         help="exit 1 when there is no anchor file to check against",
     )
 
-    p = sub.add_parser(
-        "export", help="write the database (or chosen patients) and recordings to a zip file"
-    )
+
+def _add_export_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="the archive to write (a new file)")
     p.add_argument(
         "--patient",
@@ -153,10 +149,11 @@ def _build_parser() -> argparse.ArgumentParser:
         help="export only this patient and what hangs off it (repeatable)",
     )
     _add_data_dir(p)
-    p = sub.add_parser("import", help="load an export archive into an empty installation")
+
+
+def _add_import_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", type=Path, help="a zip file written by limpact export")
     _add_data_dir(p)
-    return parser
 
 
 def _settings(args: argparse.Namespace) -> object:
@@ -595,11 +592,10 @@ def _import(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run a server command; returns the exit code."""
+def _main(args: argparse.Namespace) -> int:
+    """Run a parsed server command; its refusals are one line on stderr."""
     from server.core.config import InsecureSecretError
 
-    args = _build_parser().parse_args(argv)
     try:
         if args.command == "serve":
             return _serve(args)
@@ -619,6 +615,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+
+
+SERVE = Command("serve", "run the server and supervise the controller", _add_serve_arguments, _main)
+USER = Command("user", "user accounts: add, passwd, list", _add_user_arguments, _main)
+AUDIT = Command(
+    "audit", "the audit trail: verify its hash chain and anchors", _add_audit_arguments, _main
+)
+EXPORT = Command(
+    "export",
+    "write the database (or chosen patients) and recordings to a zip file",
+    _add_export_arguments,
+    _main,
+)
+IMPORT = Command(
+    "import", "load an export archive into an empty installation", _add_import_arguments, _main
+)
+COMMANDS = (SERVE, USER, AUDIT, EXPORT, IMPORT)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run a server command (``python -m server``); returns the exit code."""
+    return run(COMMANDS, argv, "LIMPACT clinical server")
 
 
 if __name__ == "__main__":

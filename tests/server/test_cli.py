@@ -1,5 +1,6 @@
-"""``limpact serve|user|audit`` (through ``server.cli.main`` and as a real uvicorn process):
-the one-line refusals, the admin bootstrap, the busy port, readiness and the ready line."""
+"""``limpact serve|user|audit`` (through ``server.cli.main``, the ``limpact`` dispatcher and as a
+real uvicorn process): the one-line refusals, the admin bootstrap, the busy port, readiness and
+the ready line."""
 
 from __future__ import annotations
 
@@ -54,7 +55,7 @@ def test_user_add_and_passwd_read_the_password_from_stdin_or_a_file(
     assert main(["audit", "verify"]) == 0
     seeded = len(builtin_protocols())  # the built-in protocols are audited at the first start
     assert f"audit trail ok: {seeded + 3} rows" in capsys.readouterr().out
-    from controller.cli import main as limpact  # `limpact user|audit ...` forwards here
+    from controller.cli import main as limpact  # finds `audit` through its entry point
 
     assert limpact(["audit", "verify"]) == 0
     seeded = len(builtin_protocols())  # the built-in protocols are audited at the first start
@@ -77,6 +78,30 @@ def test_bad_arguments_give_one_line_and_exit_2(
     with pytest.raises(SystemExit) as info:
         main(["serve", "--backend", "fpga"])
     assert info.value.code == 2
+
+
+def test_python_m_server_lists_and_runs_the_server_commands_only() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "server", "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    names = {line.split()[0] for line in proc.stdout.splitlines() if line.startswith("  ")}
+    assert {"serve", "user", "audit", "export", "import"} <= names
+    assert not names & {"controller", "doctor", "sim"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "server", "doctor"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert "invalid choice: 'doctor'" in proc.stderr and "'serve'" in proc.stderr
 
 
 def _free_port() -> int:

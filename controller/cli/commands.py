@@ -1,6 +1,9 @@
-"""The ``limpact`` command line.
+"""The controller's commands of the ``limpact`` command line: ``sim``, ``controller``, ``doctor``.
 
-Subcommands:
+They register themselves through the entry points ``limpact.commands`` (``pyproject.toml``);
+the dispatcher, :mod:`controller.cli`, imports this module to run or list one of them, so at
+import time it loads the standard library only (the control stack when a command runs).
+
     limpact sim tracking --profile slow|fast --load none|dummy [--json]
     limpact sim torque-bandwidth --amplitude 1 --amplitude 5 ... [--bits 14] [--plot FILE.png]
     limpact sim gravity [--json]
@@ -9,8 +12,6 @@ Subcommands:
                        [--pacing METHOD] [--spin-us US] [--cpu N] [--no-realtime] [--json]
     limpact doctor [--seconds N] [--json] [--pacing METHOD] [--spin-us US] [--cpu N]
                    [--no-realtime]
-
-    limpact serve | user | audit | export | import ...   (forwarded to server.cli)
 
 Bad arguments give one line that names the value and the allowed range, and exit code 2; no
 traceback reaches the user.
@@ -25,18 +26,12 @@ import os
 import signal
 import sys
 import warnings
-from collections.abc import Sequence
 from typing import Any
 
+from controller.cli import Command, Parser
 from controller.rt.pacing import PACING_METHODS  # standard library only: cheap at start-up
 
-__all__ = ["main"]
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        sys.stderr.write(f"limpact: error: {message}\n")
-        raise SystemExit(2)
+__all__ = ["CONTROLLER", "DOCTOR", "SIM"]
 
 
 def _num(v: Any, nd: int = 1) -> str:
@@ -147,11 +142,8 @@ def _print_cycloid(r: dict[str, Any]) -> None:
     )
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="limpact", description="LIMPACT exoskeleton controller and console")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    sim = sub.add_parser("sim", help="experiments on the simulated LIMPACT")
-    simsub = sim.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
+def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
+    simsub = sim.add_subparsers(dest="experiment", required=True, parser_class=Parser)
 
     p = simsub.add_parser("tracking", help="four-cycloid tracking test (Fig. 13, Table V)")
     p.add_argument("--profile", choices=["slow", "fast"], default="slow")
@@ -180,8 +172,6 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-velocity", type=float, default=6.5, help="rad/s")
     p.add_argument("--load", choices=["none", "dummy"], default="none")
     p.add_argument("--json", action="store_true")
-    _add_runtime_parsers(sub)
-    return parser
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -216,11 +206,6 @@ def _run(args: argparse.Namespace) -> int:
     return 2
 
 
-#: Top-level commands that belong to the server package; they are forwarded to
-#: ``server.cli.main`` so that the controller's own commands never import the web stack.
-SERVER_COMMANDS = frozenset({"serve", "user", "audit", "export", "import"})
-
-
 # ---------------------------------------------------------------- controller and doctor
 _PACINGS = PACING_METHODS
 #: Targets of the 1 kHz loop (issue 3), checked by ``doctor``.
@@ -229,8 +214,7 @@ _TARGET_LATENESS_P99_US = 250.0
 _TARGET_COMPUTE_P50_US = 150.0
 
 
-def _add_runtime_parsers(sub: Any) -> None:
-    p = sub.add_parser("controller", help="run the 1 kHz controller of one station")
+def _add_controller_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=["sim", "daq"], default="sim")
     p.add_argument("--station", default="default", help="station name (default: default)")
     p.add_argument("--config", metavar="FILE", help="the station's DAQ config (--backend daq)")
@@ -255,7 +239,8 @@ def _add_runtime_parsers(sub: Any) -> None:
     p.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="print the final report as JSON")
 
-    p = sub.add_parser("doctor", help="check the real-time loop on this computer (sim backend)")
+
+def _add_doctor_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=10.0, help="how long to run (default 10)")
     p.add_argument("--pacing", choices=_PACINGS, default=None, help="software pacing method")
     p.add_argument("--spin-us", type=float, default=None, help="spin before each deadline, us")
@@ -448,14 +433,8 @@ def _run_doctor(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``limpact`` console script."""
-    args_list = list(sys.argv[1:] if argv is None else argv)
-    if args_list and args_list[0] in SERVER_COMMANDS:
-        from server.cli import main as server_main
-
-        return server_main(args_list)
-    args = _build_parser().parse_args(args_list)
+def _main(args: argparse.Namespace) -> int:
+    """Run a parsed controller command; its refusals are one line on stderr."""
     warnings.filterwarnings("ignore", module="control")
     from controller.design.experiments import ExperimentTrippedError
 
@@ -471,5 +450,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+SIM = Command(
+    "sim",
+    "experiments on the simulated LIMPACT: tracking, torque-bandwidth, gravity, cycloid",
+    _add_sim_arguments,
+    _main,
+)
+CONTROLLER = Command(
+    "controller", "run the 1 kHz controller of one station", _add_controller_arguments, _main
+)
+DOCTOR = Command(
+    "doctor",
+    "check the real-time loop on this computer (sim backend)",
+    _add_doctor_arguments,
+    _main,
+)
