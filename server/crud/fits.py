@@ -14,7 +14,7 @@ from controller.device import (
     JOINT_LABELS,
     JOINT_NAMES,
 )
-from server.core.errors import InvalidError, NotFoundError
+from server.core.errors import ConflictError, InvalidError, NotFoundError
 from server.crud.sessions import add_event, require_open
 from server.db.models import ClinicalSession, Fit, Patient, User
 from server.domain import audit
@@ -36,7 +36,14 @@ from server.schemas.fit import (
     SupportSetting,
 )
 
-__all__ = ["fit_preview", "fit_public", "latest_fit", "list_fits", "record_fit"]
+__all__ = [
+    "fit_preview",
+    "fit_public",
+    "fit_to_check_against",
+    "latest_fit",
+    "list_fits",
+    "record_fit",
+]
 
 
 def _inputs(data: FitCreate, patient: Patient) -> FitInputs:
@@ -176,6 +183,18 @@ def latest_fit(*, session: Session, clinical: ClinicalSession) -> Fit:
     if fit is None:
         raise NotFoundError(f"session {clinical.id} has no fit recorded")
     return fit
+
+
+def fit_to_check_against(*, session: Session, clinical: ClinicalSession) -> Fit:
+    """The newest fit of a session, which a protocol is validated and dry-run against;
+    :class:`ConflictError` if none is recorded (the fit comes first)."""
+    try:
+        return latest_fit(session=session, clinical=clinical)
+    except NotFoundError:
+        raise ConflictError(
+            f"session {clinical.id} has no fit recorded; record the fit first (its joint "
+            "limits and the patient's arm are what the protocol is checked against)"
+        ) from None
 
 
 def list_fits(*, session: Session, clinical: ClinicalSession) -> list[Fit]:

@@ -13,11 +13,14 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from controller.control.safety import SafetyLimits
 from server.core.errors import InvalidError, NotFoundError, ProblemsError
+from server.crud.fits import fit_to_check_against
+from server.crud.sessions import get_session
 from server.db.models import Protocol, User, utcnow
 from server.domain import audit
-from server.domain.protocols import Checked, WireProblem, check, to_body
-from server.schemas.protocol import ProtocolBody, ProtocolPublic
+from server.domain.protocols import Checked, WireProblem, check, session_limits, to_body
+from server.schemas.protocol import ProtocolBody, ProtocolPublic, ValidationPublic
 
 __all__ = [
     "ProtocolInvalidError",
@@ -28,6 +31,7 @@ __all__ = [
     "protocol_public",
     "seed_builtins",
     "update_protocol",
+    "validate_protocol",
 ]
 
 
@@ -75,6 +79,34 @@ def _duration(c: Checked) -> float:
 
     assert c.protocol is not None
     return compile_protocol(c.protocol).duration_s
+
+
+def _limits_of_session(session: Session, session_id: str | None) -> tuple[SafetyLimits | None, str]:
+    """The limits to check against, and what they are (``device``, or ``session <id>``)."""
+    if session_id is None:
+        return None, "device"
+    clinical = get_session(session=session, session_id=session_id)
+    fit = fit_to_check_against(session=session, clinical=clinical)
+    return session_limits(fit.result), f"session {clinical.id}"
+
+
+def validate_protocol(
+    *, session: Session, body: ProtocolBody, session_id: str | None = None
+) -> ValidationPublic:
+    """Check ``body`` against the device, or the fitted limits of session ``session_id``:
+    404 without the session, 409 without its fit, :class:`ProtocolInvalidError` (422, every
+    problem) if it breaks them."""
+    limits, against = _limits_of_session(session, session_id)
+    c = check(body, limits)
+    if not c.valid:
+        raise ProtocolInvalidError(c.problems)
+    return ValidationPublic(
+        valid=True,
+        against=against,
+        duration_s=_duration(c),
+        kind=c.kind,  # type: ignore[arg-type]
+        problems=[],
+    )
 
 
 def get_protocol(*, session: Session, protocol_id: str) -> Protocol:

@@ -234,11 +234,6 @@ class TrialManager:
             logger.warning("refused start not audited (the data disk is full): %s", reason)
         raise error(reason)
 
-    def _controller_view(self) -> Any:
-        from server.api.routes.sessions import controller_view
-
-        return controller_view(self.services)
-
     # ------------------------------------------------------------------ start
     def start(self, *, session_id: str, protocol_id: str, actor: User) -> Trial:
         """Start a trial (see the module docstring); raises on refusal, nothing started."""
@@ -263,7 +258,7 @@ class TrialManager:
             protocol = get_protocol(session=s, protocol_id=protocol_id)
             body = ProtocolBody.model_validate(protocol.body)
             status = clinical.status
-            ready = readiness(session=s, clinical=clinical, controller=self._controller_view())
+            ready = readiness(session=s, clinical=clinical, controller=svc.controller_view())
             fit = s.execute(
                 select(Fit)
                 .where(Fit.session_id == session_id)

@@ -19,7 +19,6 @@ from sqlalchemy import orm as sqlalchemy_orm
 from server.api import routing
 from server.api.deps import _api_routes
 from server.api.main import API_PREFIX, api_routers
-from server.api.routes import sessions as routes_sessions
 from server.crud import patients as patients_crud
 from server.crud import sessions as sessions_crud
 from server.db.engine import READ_CACHE, Database
@@ -280,7 +279,7 @@ def test_readiness_built_while_the_controller_changed_is_not_kept_for_the_old_st
 
     def latching(**kwargs: Any) -> Any:
         state.latched_fault = True
-        kwargs["controller"] = routes_sessions.controller_view(api.services)
+        kwargs["controller"] = api.services.controller_view()
         return real(**kwargs)
 
     monkeypatch.setattr(sessions_crud, "readiness", latching)

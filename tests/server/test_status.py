@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -210,3 +211,92 @@ def test_return_to_range_is_for_operators_forwarded_audited_and_a_refusal_explai
     ).json()["data"]
     assert len(rows) == 1 and rows[0]["reason"] == body["reason"]
     assert rows[0]["before"]["state"] == "OFF" and rows[0]["after"]["accepted"] is False
+
+
+def _audited(api: Api, action: str) -> list[dict[str, Any]]:
+    r = api.client.get(f"/api/v1/audit?action={action}", headers=api.as_role("admin"))
+    assert r.status_code == 200, r.text
+    rows: list[dict[str, Any]] = r.json()["data"]
+    return rows
+
+
+def test_without_a_controller_the_commands_are_refused_and_the_estop_is_audited(
+    api: Api,
+) -> None:
+    """A server without a station monitor or a supervisor (the ``api`` fixture): the commands
+    answer 409 in words and are not audited; the e-stop press is audited and answered 409."""
+    body = {"reason": "Checking the refusals of a server without a controller."}
+    operator = api.as_role("operator")
+    for path, action in [
+        ("/status/reset-fault", "controller.reset_fault"),
+        ("/status/return-to-range", "controller.return_to_range"),
+    ]:
+        r = api.client.post(f"/api/v1{path}", json=body, headers=operator)
+        assert r.status_code == 409, r.text
+        assert r.json() == {"detail": "no controller is configured on this server"}
+        assert _audited(api, action) == []
+    r = api.client.post("/api/v1/status/controller/restart", json=body, headers=operator)
+    assert r.status_code == 409, r.text
+    assert r.json() == {"detail": "this server does not supervise a controller (--no-controller)"}
+    assert _audited(api, "controller.restart") == []
+
+    r = api.client.post("/api/v1/status/estop", headers=api.as_role("viewer"))
+    assert r.status_code == 409, r.text
+    pressed = r.json()
+    assert not pressed["delivered"] and not pressed["estop_written"]
+    assert pressed["press_recorded"] and pressed["reason"] == (
+        "no controller is configured on this server"
+    )
+    assert pressed["detail"] == (
+        "e-stop not acknowledged (no controller is configured on this server): ESTOP written "
+        "to the mailbox: no; heartbeat withheld until the reset: no; press recorded: yes"
+    )
+    (row,) = _audited(api, "controller.estop")
+    assert row["target_type"] == "controller" and row["target_id"] == api.services.settings.station
+    assert row["after"]["delivered"] is False and row["after"]["estop_written"] is False
+
+
+def test_a_controller_that_does_not_answer_a_command_is_a_503_and_not_audited(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Connected but silent: 503 naming the silence (no Retry-After), nothing audited; a
+    latched e-stop the controller has not acknowledged refuses the reset with 409."""
+    from controller.rt.link import LinkError
+    from server.station.monitor import EstopLatchedError, StationSnapshot
+
+    def silent(*_: Any, **__: Any) -> Any:
+        raise TimeoutError("no ack in 0.5 s")
+
+    snap = StationSnapshot(station="s", attached=True, alive=True, safety_state="FAULT")
+    monitor = SimpleNamespace(snapshot=lambda: snap, send=silent, release_estop=lambda: False)
+    monkeypatch.setattr(api.services, "monitor", monitor)
+    body = {"reason": "Checking a controller that does not answer."}
+    operator = api.as_role("operator")
+    r = api.client.post("/api/v1/status/reset-fault", json=body, headers=operator)
+    assert r.status_code == 503, r.text
+    assert r.json() == {"detail": "the controller did not answer: no ack in 0.5 s"}
+    assert "retry-after" not in r.headers
+    assert _audited(api, "controller.reset_fault") == []
+
+    def latched(*_: Any, **__: Any) -> Any:
+        raise EstopLatchedError("the e-stop is latched")
+
+    monitor.send = latched
+    r = api.client.post("/api/v1/status/return-to-range", json=body, headers=operator)
+    assert r.status_code == 409 and r.json() == {"detail": "the e-stop is latched"}, r.text
+    monitor.release_estop = latched
+    r = api.client.post("/api/v1/status/reset-fault", json=body, headers=operator)
+    assert r.status_code == 409 and r.json() == {"detail": "the e-stop is latched"}, r.text
+
+    def gone(*_: Any, **__: Any) -> Any:
+        raise LinkError("the segment is gone")
+
+    monitor.send, monitor.release_estop = gone, lambda: False
+    r = api.client.post("/api/v1/status/return-to-range", json=body, headers=operator)
+    assert r.status_code == 503, r.text
+    assert r.json() == {"detail": "the controller did not answer: the segment is gone"}
+    assert _audited(api, "controller.return_to_range") == []
+    snap = StationSnapshot(station="s", attached=True, alive=False)
+    monitor.snapshot = lambda: snap
+    r = api.client.post("/api/v1/status/return-to-range", json=body, headers=operator)
+    assert r.status_code == 409 and r.json() == {"detail": "the controller is not connected"}

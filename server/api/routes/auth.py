@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import secrets
 from typing import Annotated
 
 from fastapi import Form, HTTPException, Request, Response
@@ -13,12 +12,7 @@ from server.api.deps import SESSION_COOKIE, CurrentPrincipal, CurrentUser, Servi
 from server.api.responses import AUTH, FOREIGN_ORIGIN, RATE_LIMITED, UNAVAILABLE, responses
 from server.api.routing import api_router
 from server.api.security_headers import foreign_origin
-from server.core.errors import InvalidError
 from server.core.ratelimit import ThrottledError
-from server.crud import auth as auth_crud
-from server.crud import users as users_crud
-from server.db.models import User
-from server.domain import audit
 from server.schemas.user import (
     LoginRequest,
     LoginResponse,
@@ -27,7 +21,7 @@ from server.schemas.user import (
     TokenForm,
     UserPublic,
 )
-from server.services import AppServices
+from server.services import AppServices, LoginGrant
 
 __all__ = ["router"]
 
@@ -66,55 +60,41 @@ def _check_login(
     session: Session,
     username: str,
     password: str,
-) -> User:
-    """The user, or 401/403/429: the origin rule, the throttle (server/core/ratelimit.py),
-    then the password. A success sets (or renews) the account's known-client cookie."""
+) -> LoginGrant:
+    """The granted login, or 401/403/429: the origin rule, the throttle (server/core/ratelimit.py),
+    then the password (:meth:`AppServices.check_login`). A success sets (or renews) the
+    account's known-client cookie."""
     refused = foreign_origin(
         request.headers, request.scope["scheme"], services.settings.allowed_origins
     )
     if refused is not None:  # before counting: a foreign page cannot spend the user's attempts
         raise HTTPException(status_code=403, detail=refused)
-    account = username.strip().lower()
-    cookie_name = services.keys.device_cookie_name(account)
-    device = services.keys.device_nonce(account, request.cookies.get(cookie_name))
-    source = _client(request)
     try:
-        attempt = services.limiter.begin(account=account, source=source, device=device)
+        grant = services.check_login(
+            session,
+            username=username,
+            password=password,
+            source=_client(request),
+            cookies=request.cookies,
+        )
     except ThrottledError as exc:
         raise _throttled(exc) from None
-    user = auth_crud.authenticate(
-        session=session, passwords=services.passwords, username=username, password=password
-    )
-    seen: dict[str, str] = {"client": source} | ({"device": device} if device else {})
-    if user is None:
-        audit.append(
-            session=session,
-            key=services.audit_key,
-            user=None,
-            action="auth.login_failed",
-            target_type="user",
-            target_id=username[:64],
-            after=seen,
-        )
-        session.commit()
+    if grant is None:
         raise HTTPException(
             status_code=401,
             detail="wrong user name or password",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    services.limiter.succeeded(attempt)
-    nonce = device or secrets.token_urlsafe(16)
-    request.state.login_device = nonce  # audited with the login
     response.set_cookie(
-        cookie_name,
-        services.keys.device_cookie(account, nonce),
+        grant.cookie_name,
+        grant.cookie_value,
         max_age=int(services.settings.login_device_lifetime_s),
         path=_DEVICE_PATH,
         httponly=True,
         samesite="strict",
         secure=services.settings.cookie_secure,
     )
-    return user
+    return grant
 
 
 @router.post(
@@ -130,25 +110,9 @@ def login(
     services: ServicesDep,
     session: SessionDep,
 ) -> LoginResponse:
-    user = _check_login(request, response, services, session, body.username, body.password)
+    grant = _check_login(request, response, services, session, body.username, body.password)
     s = services.settings
-    token, auth = auth_crud.open_auth_session(
-        session=session,
-        keys=services.keys,
-        user=user,
-        kind="cookie",
-        lifetime_s=s.session_absolute_timeout_s,
-    )
-    audit.append(
-        session=session,
-        key=services.audit_key,
-        user=user,
-        action="auth.login",
-        target_type="user",
-        target_id=user.id,
-        after={"via": "cookie", "client": _client(request), "device": request.state.login_device},
-    )
-    session.commit()
+    token, auth = services.open_login(session, grant=grant, via="cookie", source=_client(request))
     response.set_cookie(
         SESSION_COOKIE,
         token,
@@ -159,7 +123,7 @@ def login(
         secure=s.cookie_secure,
     )
     return LoginResponse(
-        user=UserPublic.model_validate(user),
+        user=UserPublic.model_validate(grant.user),
         csrf_token=services.keys.csrf_token(auth.token_hash),
         expires_at=auth.expires_at,
         idle_timeout_s=s.session_idle_timeout_s,
@@ -179,22 +143,9 @@ def token(
     services: ServicesDep,
     session: SessionDep,
 ) -> Token:
-    user = _check_login(request, response, services, session, form.username, form.password)
-    lifetime = services.settings.token_lifetime_s
-    raw, _ = auth_crud.open_auth_session(
-        session=session, keys=services.keys, user=user, kind="bearer", lifetime_s=lifetime
-    )
-    audit.append(
-        session=session,
-        key=services.audit_key,
-        user=user,
-        action="auth.login",
-        target_type="user",
-        target_id=user.id,
-        after={"via": "bearer", "client": _client(request), "device": request.state.login_device},
-    )
-    session.commit()
-    return Token(access_token=raw, expires_in=int(lifetime))
+    grant = _check_login(request, response, services, session, form.username, form.password)
+    raw, _ = services.open_login(session, grant=grant, via="bearer", source=_client(request))
+    return Token(access_token=raw, expires_in=int(services.settings.token_lifetime_s))
 
 
 @router.post(
@@ -206,17 +157,7 @@ def token(
 def logout(
     principal: CurrentPrincipal, services: ServicesDep, session: SessionDep, response: Response
 ) -> Response:
-    auth_crud.revoke(session=session, auth_id=principal.auth_id)
-    audit.append(
-        session=session,
-        key=services.audit_key,
-        user=principal.user,
-        action="auth.logout",
-        target_type="user",
-        target_id=principal.user.id,
-    )
-    session.commit()
-    services.auth_cache.clear()
+    services.log_out(session, user=principal.user, auth_id=principal.auth_id)
     out = Response(status_code=204)
     out.delete_cookie(SESSION_COOKIE, path="/")
     return out
@@ -242,17 +183,7 @@ async def me(user: CurrentUser) -> UserPublic:
 def change_password(
     body: PasswordChange, user: CurrentUser, services: ServicesDep, session: SessionDep
 ) -> Response:
-    me_ = users_crud.get_user(session=session, user_id=user.id)
-    if not services.passwords.verify(me_.password_hash, body.current_password):
-        raise InvalidError(("body", "current_password"), "current_password is wrong")
-    users_crud.set_password(
-        session=session,
-        passwords=services.passwords,
-        key=services.audit_key,
-        actor=me_,
-        user=me_,
-        password=body.new_password,
+    services.change_password(
+        session, user_id=user.id, current=body.current_password, new=body.new_password
     )
-    session.commit()
-    services.auth_cache.clear()
     return Response(status_code=204)

@@ -11,13 +11,7 @@ from fastapi import Query, Response
 from server.api.deps import OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
 from server.api.routing import api_router
-from server.core.errors import ConflictError, NotFoundError
-from server.crud import fits as fits_crud
 from server.crud import protocols as crud
-from server.crud import sessions as sessions_crud
-from server.crud.protocols import ProtocolInvalidError
-from server.db.models import ClinicalSession, Fit, Patient
-from server.domain.protocols import check, session_limits
 from server.schemas.protocol import (
     DryRunPublic,
     DryRunRequest,
@@ -26,7 +20,7 @@ from server.schemas.protocol import (
     ProtocolsPublic,
     ValidationPublic,
 )
-from server.trials.dryruns import dry_run_for, report_public
+from server.trials.dryruns import report_public
 
 __all__ = ["router"]
 
@@ -69,24 +63,6 @@ def create_protocol(
     return crud.protocol_public(p)
 
 
-def _limits_of_session(session: SessionDep, session_id: uuid.UUID | None) -> tuple[object, str]:
-    if session_id is None:
-        return None, "device"
-    clinical = sessions_crud.get_session(session=session, session_id=str(session_id))
-    fit = _fit_of(session, clinical)
-    return session_limits(fit.result), f"session {clinical.id}"
-
-
-def _fit_of(session: SessionDep, clinical: ClinicalSession) -> Fit:
-    try:
-        return fits_crud.latest_fit(session=session, clinical=clinical)
-    except NotFoundError:
-        raise ConflictError(
-            f"session {clinical.id} has no fit recorded; record the fit first (its joint "
-            "limits and the patient's arm are what the protocol is checked against)"
-        ) from None
-
-
 @router.post(
     "/validate",
     response_model=ValidationPublic,
@@ -101,19 +77,8 @@ def validate_protocol(
         uuid.UUID | None, Query(description="check against this session's fitted limits")
     ] = None,
 ) -> ValidationPublic:
-    limits, against = _limits_of_session(session, session_id)
-    c = check(body, limits)  # type: ignore[arg-type]
-    if not c.valid:
-        raise ProtocolInvalidError(c.problems)
-    from controller.protocols.protocol import compile_protocol
-
-    assert c.protocol is not None
-    return ValidationPublic(
-        valid=True,
-        against=against,
-        duration_s=compile_protocol(c.protocol).duration_s,
-        kind=c.kind,  # type: ignore[arg-type]
-        problems=[],
+    return crud.validate_protocol(
+        session=session, body=body, session_id=None if session_id is None else str(session_id)
     )
 
 
@@ -161,10 +126,7 @@ def dry_run_protocol(
     _: OperatorUser,
     services: ServicesDep,
 ) -> DryRunPublic:
-    p = crud.get_protocol(session=session, protocol_id=str(protocol_id))
-    clinical = sessions_crud.get_session(session=session, session_id=str(body.session_id))
-    fit = _fit_of(session, clinical)
-    patient = session.get(Patient, clinical.patient_id)
-    report = dry_run_for(p, fit, patient, seed=body.seed, runner=services.dry_runner)
-    services.dry_runs.put((p.id, fit.id, body.seed), report)
+    report = services.dry_run(
+        session, protocol_id=str(protocol_id), session_id=str(body.session_id), seed=body.seed
+    )
     return report_public(report)

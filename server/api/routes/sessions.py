@@ -29,25 +29,16 @@ from server.schemas.session import (
 )
 from server.services import AppServices
 
-__all__ = ["controller_view", "router"]
+__all__ = ["router"]
 
 router = api_router(prefix="/sessions", tags=["sessions"], responses=responses(AUTH, UNAVAILABLE))
 ReasonQuery = Annotated[str, StringConstraints(max_length=1000, pattern=NO_CONTROL_CHARS)]
 
 
-def controller_view(services: AppServices) -> crud.ControllerView:
-    """The controller's connection and fault state for readiness."""
-    if services.monitor is None:
-        return crud.ControllerView.unknown()
-    snap = services.monitor.snapshot()
-    return crud.ControllerView(
-        connected=snap.attached and snap.alive, latched_fault=snap.latched_fault
-    )
-
-
 def _controller_of(kwargs: Mapping[str, Any]) -> crud.ControllerView:
     """What a session's readiness reads besides the database (the read cache's ``vary``)."""
-    return controller_view(kwargs["services"])
+    services: AppServices = kwargs["services"]
+    return services.controller_view()
 
 
 @router.get("", response_model=SessionsPublic, summary="List sessions, newest first")
@@ -68,7 +59,7 @@ def list_sessions(
         skip=skip,
         limit=limit,
     )
-    view = controller_view(services)
+    view = services.controller_view()
     return SessionsPublic(
         data=crud.session_publics(session=session, rows=rows, controller=view),
         count=count,
@@ -90,7 +81,7 @@ def create_session(
         notes=body.notes,
     )
     session.commit()
-    return crud.session_public(session=session, clinical=s, controller=controller_view(services))
+    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.get(
@@ -101,7 +92,7 @@ def get_session(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> SessionPublic:
     s = crud.get_session(session=session, session_id=str(session_id))
-    return crud.session_public(session=session, clinical=s, controller=controller_view(services))
+    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.get(
@@ -115,7 +106,7 @@ def get_readiness(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> Readiness:
     s = crud.get_session(session=session, session_id=str(session_id))
-    return crud.readiness(session=session, clinical=s, controller=controller_view(services))
+    return crud.readiness(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.patch(
@@ -141,7 +132,7 @@ def update_session(
         operator_id=str(body.operator_id) if body.operator_id else None,
     )
     session.commit()
-    return crud.session_public(session=session, clinical=s, controller=controller_view(services))
+    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.post(
@@ -163,7 +154,7 @@ def close_session(
     )
     session.commit()
     services.anchor_audit("session.close")  # the head, with this close, outside the database
-    return crud.session_public(session=session, clinical=s, controller=controller_view(services))
+    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.delete(

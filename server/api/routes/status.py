@@ -12,21 +12,18 @@ the answer waits for it at most 0.5 s). The answer lists what was done: 200 when
 acknowledged the ESTOP within 0.25 s, else 202 (latched, the stop under way: the controller
 stalled, gone or not there yet) with the same body and ``detail`` in words.
 The reset (``POST /status/reset-fault``) releases the latch first, then resets the controller.
+The commands and their audit are the services' (:meth:`server.services.AppServices.estop`,
+:meth:`~server.services.AppServices.controller_command`); the routes answer what they came to.
 """
 
 from __future__ import annotations
 
-import asyncio
-import concurrent.futures
-import logging
 import time
 from typing import Any
 
 from fastapi import HTTPException
 from fastapi.responses import JSONResponse
-from sqlalchemy.orm import Session
 
-from controller.rt.link import CommandKind, LinkError
 from server import __version__
 from server.api.deps import (
     CurrentPrincipalNow,
@@ -37,8 +34,6 @@ from server.api.deps import (
 )
 from server.api.responses import AUTH, CONFLICT, UNAVAILABLE, responses
 from server.api.routing import api_router
-from server.db.models import User
-from server.domain import audit
 from server.schemas.status import (
     CommandResult,
     ControllerStatus,
@@ -51,27 +46,18 @@ from server.schemas.status import (
     SupervisorPublic,
     TimingPublic,
 )
-from server.services import AppServices
-from server.station.monitor import EstopLatchedError, EstopResult, StationSnapshot
+from server.services import AppServices, CommandOutcome
 
 __all__ = ["controller_status", "router"]
 
-logger = logging.getLogger(__name__)
 router = api_router(prefix="/status", tags=["status"], responses=responses(AUTH, UNAVAILABLE))
-_ESTOP_EXECUTOR = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="estop")
-# The e-stop's audit rows wait for the database writer: on a thread of their own, so that a
-# slow write never holds up the next press's command.
-_ESTOP_AUDIT_EXECUTOR = concurrent.futures.ThreadPoolExecutor(
-    max_workers=1, thread_name_prefix="estop-audit"
-)
-#: How long the e-stop's answer waits for its audit row, s (the row is written anyway).
-ESTOP_AUDIT_WAIT_S = 0.5
 
 
-def _snapshot(services: AppServices) -> StationSnapshot:
-    if services.monitor is None:
-        return StationSnapshot(station=services.settings.station, attached=False, alive=False)
-    return services.monitor.snapshot()
+def _answer(outcome: CommandOutcome) -> CommandResult:
+    """The answer to a controller command: 409 when refused, 503 when not answered."""
+    if not outcome.accepted:
+        raise HTTPException(status_code=503 if outcome.unanswered else 409, detail=outcome.reason)
+    return CommandResult(accepted=True, reason=outcome.reason)
 
 
 def _timing(t: Any) -> TimingPublic | None:
@@ -105,7 +91,7 @@ def disk_status(services: AppServices) -> DiskPublic:
 
 def controller_status(services: AppServices) -> ControllerStatus:
     """The controller part of the status."""
-    snap = _snapshot(services)
+    snap = services.station_snapshot()
     sup = services.supervisor.status() if services.supervisor is not None else None
     return ControllerStatus(
         station=snap.station,
@@ -147,7 +133,7 @@ async def get_status(services: ServicesDep, _: ViewerUser) -> StatusPublic:
 
 @router.get("/safety", response_model=SafetyPublic, summary="The controller's safety state")
 async def get_safety(services: ServicesDep, _: ViewerUser) -> SafetyPublic:
-    snap = _snapshot(services)
+    snap = services.station_snapshot()
     connected = snap.attached and snap.alive
     return SafetyPublic(
         station=snap.station,
@@ -157,26 +143,6 @@ async def get_safety(services: ServicesDep, _: ViewerUser) -> SafetyPublic:
         latched_fault=snap.latched_fault,
         estop_active=snap.safety_state == "ESTOP",
     )
-
-
-def _audit_estop(services: AppServices, user: User, after: dict[str, Any]) -> bool:
-    """Write the ``controller.estop`` row; True once committed."""
-    try:
-        with services.db.writer() as session:
-            audit.append(
-                session=session,
-                key=services.audit_key,
-                user=user,
-                action="controller.estop",
-                target_type="controller",
-                target_id=services.settings.station,
-                after=after,
-            )
-            session.commit()
-        return True
-    except Exception:
-        logger.exception("could not audit the e-stop %s", after)
-        return False
 
 
 def _yes(flag: bool) -> str:
@@ -200,34 +166,8 @@ def _yes(flag: bool) -> str:
     summary="Emergency stop (any logged-in user; never rate-limited)",
 )
 async def estop(principal: CurrentPrincipalNow, services: ServicesDep) -> Any:
-    monitor = services.monitor
-    loop = asyncio.get_running_loop()
-    if monitor is None:
-        result = EstopResult(
-            written=False,
-            acknowledged=False,
-            accepted=False,
-            reason="no controller is configured on this server",
-            heartbeat_withheld=False,
-        )
-    else:
-        result = await loop.run_in_executor(_ESTOP_EXECUTOR, monitor.estop)
-    after = {
-        "delivered": result.acknowledged,
-        "accepted": result.accepted,
-        "reason": result.reason,
-        "estop_written": result.written,
-        "heartbeat_withheld": result.heartbeat_withheld,
-        "controller_pid": result.controller_pid,
-        "controller_alive": result.controller_alive,
-    }
-    write = loop.run_in_executor(
-        _ESTOP_AUDIT_EXECUTOR, _audit_estop, services, principal.user, after
-    )
-    try:
-        recorded = await asyncio.wait_for(asyncio.shield(write), ESTOP_AUDIT_WAIT_S)
-    except TimeoutError:
-        recorded = False  # the row is still written; the answer does not wait longer
+    pressed = await services.estop(principal.user)
+    result, recorded = pressed.result, pressed.recorded
     body = EstopPublic(
         delivered=result.acknowledged,
         accepted=result.accepted,
@@ -247,7 +187,7 @@ async def estop(principal: CurrentPrincipalNow, services: ServicesDep) -> Any:
     )
     # 202: latched and under way (ESTOP in the mailbox, or sent when a controller appears; the
     # heartbeat withheld). 409 without a station monitor at all: only the audit row was done.
-    code = 409 if monitor is None else 202
+    code = 409 if not pressed.configured else 202
     return JSONResponse(status_code=code, content=body.model_dump(mode="json"))
 
 
@@ -263,72 +203,7 @@ def reset_fault(
     """Release the server's e-stop latch if one is set (the heartbeat resumes; refused, 409,
     while the controller is not connected or has not acknowledged the ESTOP), then reset the
     controller's latched faults."""
-    released = False
-    if services.monitor is not None:
-        try:
-            released = services.monitor.release_estop()
-        except EstopLatchedError as exc:
-            raise HTTPException(status_code=409, detail=str(exc)) from None
-    return _audited_command(
-        services, session, user, CommandKind.RESET_FAULT, body.reason, "controller.reset_fault",
-        "the reset", estop_released=released,
-    )  # fmt: skip
-
-
-def _audited_command(
-    services: AppServices,
-    session: Session,
-    user: User,
-    kind: CommandKind,
-    reason: str,
-    action: str,
-    what: str,
-    *,
-    estop_released: bool = False,
-) -> CommandResult:
-    """Send a payload-less safety command, audit it with the state before and the answer.
-
-    409 when there is no controller, it is not connected, it refuses (``what`` names the
-    request in the refusal), or the server's e-stop is latched; 503 when it does not answer in
-    0.5 s. ``estop_released``: the server's e-stop latch was released just before (audited,
-    and said in the answer).
-    """
-    snap = _snapshot(services)
-    if services.monitor is None:
-        raise HTTPException(status_code=409, detail="no controller is configured on this server")
-    if not (snap.attached and snap.alive):
-        raise HTTPException(status_code=409, detail="the controller is not connected")
-    before = {"state": snap.safety_state, "faults": list(snap.faults)}
-    try:
-        ack = services.monitor.send(kind, (), timeout_s=0.5)
-    except EstopLatchedError as exc:
-        raise HTTPException(status_code=409, detail=str(exc)) from None
-    except (LinkError, TimeoutError) as exc:
-        raise HTTPException(
-            status_code=503, detail=f"the controller did not answer: {exc}"
-        ) from None
-    after: dict[str, Any] = {"accepted": ack.accepted, "reason": ack.reason}
-    released = ""
-    if estop_released:
-        after["estop_latch_released"] = True
-        released = "; the server's e-stop latch was released (heartbeat resumed)"
-    audit.append(
-        session=session,
-        key=services.audit_key,
-        user=user,
-        action=action,
-        target_type="controller",
-        target_id=services.settings.station,
-        before=before,
-        after=after,
-        reason=reason,
-    )
-    session.commit()
-    if not ack.accepted:
-        raise HTTPException(
-            status_code=409, detail=f"the controller refused {what}: {ack.reason}{released}"
-        )
-    return CommandResult(accepted=True, reason=ack.reason + released)
+    return _answer(services.reset_fault(session, user=user, reason=body.reason))
 
 
 @router.post(
@@ -350,10 +225,7 @@ def return_to_range(
     or a return that takes longer than 20 s, trips. Watch the patient while it moves; the
     e-stop stops it.
     """
-    return _audited_command(
-        services, session, user, CommandKind.RETURN_TO_RANGE, body.reason,
-        "controller.return_to_range", "the return to range",
-    )  # fmt: skip
+    return _answer(services.return_to_range(session, user=user, reason=body.reason))
 
 
 @router.post(
@@ -365,26 +237,4 @@ def return_to_range(
 def restart_controller(
     body: ReasonBody, services: ServicesDep, session: SessionDep, user: OperatorUser
 ) -> CommandResult:
-    from server.station.supervisor import RestartRefusedError
-
-    sup = services.supervisor
-    if sup is None:
-        raise HTTPException(
-            status_code=409, detail="this server does not supervise a controller (--no-controller)"
-        )
-    try:
-        sup.restart()
-    except RestartRefusedError as exc:
-        raise HTTPException(status_code=409, detail=str(exc)) from None
-    audit.append(
-        session=session,
-        key=services.audit_key,
-        user=user,
-        action="controller.restart",
-        target_type="controller",
-        target_id=services.settings.station,
-        after={"pid": sup.status().pid},
-        reason=body.reason,
-    )
-    session.commit()
-    return CommandResult(accepted=True, reason="restarted")
+    return _answer(services.restart_controller(session, user=user, reason=body.reason))

@@ -10,14 +10,14 @@ from typing import Annotated
 
 from fastapi import BackgroundTasks, Query
 from fastapi.responses import FileResponse
-from sqlalchemy import func, select
 
 from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
 from server.api.routing import api_router
-from server.core.errors import ConflictError, InvalidError, NotFoundError
+from server.core.errors import ConflictError, InvalidError
 from server.crud import sessions as sessions_crud
-from server.db.models import Protocol, Trial, utcnow
+from server.crud import trials as crud
+from server.db.models import Trial, utcnow
 from server.exports.bundle import export_session_bundle
 from server.schemas.trial import (
     DatabaseExportRequest,
@@ -46,16 +46,11 @@ def _manager(services: AppServices) -> TrialManager:
 
 
 def _public(session: SessionDep, t: Trial) -> TrialPublic:
-    p = session.get(Protocol, t.protocol_id)
-    assert p is not None
-    return trial_public(t, p)
+    return trial_public(t, crud.trial_protocol(session=session, trial=t))
 
 
 def _trial(session: SessionDep, trial_id: uuid.UUID) -> Trial:
-    t = session.get(Trial, str(trial_id))
-    if t is None:
-        raise NotFoundError(f"trial {trial_id} not found")
-    return t
+    return crud.get_trial(session=session, trial_id=str(trial_id))
 
 
 @router.post(
@@ -77,9 +72,7 @@ def start_trial(
     manager = _manager(services)
     t = manager.start(session_id=str(session_id), protocol_id=str(body.protocol_id), actor=user)
     with services.db.reader() as s:
-        row = s.get(Trial, t.id)
-        assert row is not None
-        return _public(s, row)
+        return _public(s, crud.get_trial(session=s, trial_id=t.id))
 
 
 @router.get(
@@ -96,12 +89,8 @@ def list_trials(
     limit: Annotated[int, Query(ge=1, le=200)] = 100,
 ) -> TrialsPublic:
     clinical = sessions_crud.get_session(session=session, session_id=str(session_id))
-    cond = Trial.session_id == clinical.id
-    count = session.execute(select(func.count()).select_from(Trial).where(cond)).scalar_one()
-    rows = session.execute(
-        select(Trial).where(cond).order_by(Trial.run).offset(skip).limit(limit)
-    ).scalars()
-    return TrialsPublic(data=[_public(session, t) for t in rows], count=int(count))
+    rows, count = crud.list_trials(session=session, clinical=clinical, skip=skip, limit=limit)
+    return TrialsPublic(data=[_public(session, t) for t in rows], count=count)
 
 
 @router.get(
