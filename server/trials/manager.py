@@ -48,7 +48,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 from sqlalchemy import func, select
@@ -83,6 +83,9 @@ from server.trials.disk import (
 from server.trials.dryruns import dry_run_for, trip_text
 from server.trials.recording import read_recording, sha256_file
 from server.trials.runner import TrialResult, TrialRunner, TrialStartError
+
+if TYPE_CHECKING:  # the services hold the trial manager: a real import would climb a layer
+    from server.services import AppServices
 
 __all__ = ["TrialManager", "recorded_progress", "recover", "trial_public"]
 
@@ -161,7 +164,7 @@ def _pending_path(data_dir: Path, trial_id: str) -> Path:
 class TrialManager:
     """The trials of one server process (see the module docstring)."""
 
-    def __init__(self, services: Any) -> None:
+    def __init__(self, services: AppServices) -> None:
         self.services = services
         self._lock = threading.Lock()
         self._active: _Active | None = None
@@ -821,7 +824,7 @@ def _apply_outcome(t: Trial, outcome: dict[str, Any], data_dir: Path) -> None:
         t.recording_bytes = file.stat().st_size
 
 
-def _store_outcome(services: Any, data_dir: Path, outcome: dict[str, Any]) -> None:
+def _store_outcome(services: AppServices, data_dir: Path, outcome: dict[str, Any]) -> None:
     """Write a trial's outcome, its audit row and session event (one transaction)."""
     with services.db.writer() as s:
         t = s.get(Trial, outcome["trial_id"])
@@ -903,7 +906,7 @@ def _lost_from_ring(client: LinkClient | None, trial: Trial, after_tick: int) ->
     return int(np.count_nonzero(played))
 
 
-def recover(services: Any, *, client: LinkClient | None = None) -> list[str]:
+def recover(services: AppServices, *, client: LinkClient | None = None) -> list[str]:
     """Close the trials a dead server left unfinished; return their ids (see module doc).
 
     A trial with a pending-outcome file (its server could not store the outcome for want of
@@ -932,7 +935,7 @@ def _read_pending(data_dir: Path, trial_id: str) -> dict[str, Any] | None:
     return got if isinstance(got, dict) and got.get("trial_id") == trial_id else None
 
 
-def _recover(services: Any, client: LinkClient | None, data_dir: Path) -> list[str]:
+def _recover(services: AppServices, client: LinkClient | None, data_dir: Path) -> list[str]:
     closed: list[str] = []
     with services.db.writer() as s:
         rows = list(
