@@ -34,6 +34,7 @@ from server.schemas.session import EventPublic, Readiness, SessionPublic
 __all__ = [
     "ControllerView",
     "add_event",
+    "add_note",
     "close_session",
     "create_session",
     "delete_session",
@@ -106,6 +107,24 @@ def add_event(
     )
     session.add(ev)
     session.flush()
+    return ev
+
+
+def add_note(
+    *, session: Session, key: bytes, clinical: ClinicalSession, kind: str, user: User, text: str
+) -> SessionEvent:
+    """Add an operator's note to an open session's log (audited as ``session.note``)."""
+    require_open(clinical)
+    ev = add_event(session=session, clinical=clinical, kind=kind, user=user, detail={"text": text})
+    audit.append(
+        session=session,
+        key=key,
+        user=user,
+        action="session.note",
+        target_type="session",
+        target_id=clinical.id,
+        after={"event_id": ev.id, "text": text},
+    )
     return ev
 
 

@@ -194,3 +194,19 @@ def test_sessions_are_listed_and_handed_over(api: Api) -> None:
         == 204
     )
     assert api.client.get(f"/api/v1/sessions/{a['id']}", headers=v).status_code == 404
+
+
+def test_a_note_is_logged_in_the_session_and_audited(api: Api) -> None:
+    s = api.session()
+    op = api.as_role("operator")
+    text = "Patient reports shoulder discomfort."
+    r = api.client.post(f"/api/v1/sessions/{s['id']}/events", json={"text": text}, headers=op)
+    assert r.status_code == 201, r.text
+    note = r.json()
+    assert note["kind"] == "note" and note["detail"] == {"text": text}
+    rows = api.client.get("/api/v1/audit?action=session.note", headers=api.as_role("admin")).json()[
+        "data"
+    ]
+    assert len(rows) == 1 and rows[0]["target_type"] == "session"
+    assert rows[0]["target_id"] == s["id"]
+    assert rows[0]["after"] == {"event_id": note["id"], "text": text}

@@ -14,7 +14,6 @@ from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
 from server.api.routing import api_router, light_read
 from server.crud import sessions as crud
-from server.domain import audit
 from server.schemas.common import NO_CONTROL_CHARS
 from server.schemas.session import (
     EventCreate,
@@ -211,18 +210,14 @@ def add_event(
     user: OperatorUser,
     services: ServicesDep,
 ) -> EventPublic:
-    s = crud.require_open(crud.get_session(session=session, session_id=str(session_id)))
-    ev = crud.add_event(
-        session=session, clinical=s, kind=body.kind, user=user, detail={"text": body.text}
-    )
-    audit.append(
+    s = crud.get_session(session=session, session_id=str(session_id))
+    ev = crud.add_note(
         session=session,
         key=services.audit_key,
+        clinical=s,
+        kind=body.kind,
         user=user,
-        action="session.note",
-        target_type="session",
-        target_id=s.id,
-        after={"event_id": ev.id, "text": body.text},
+        text=body.text,
     )
     session.commit()
     return crud.event_public(ev)
