@@ -13,7 +13,7 @@ operator and the exporting user (their account names).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from sqlalchemy import select
@@ -36,6 +36,9 @@ from server.db.models import (
 from server.domain import audit
 from server.exports.bids import ExportTrial, bids_label, export_session
 from server.trials.recording import read_recording
+
+if TYPE_CHECKING:  # the services are above the exports; only the type is needed here
+    from server.services import AppServices
 
 __all__ = ["export_session_bundle"]
 
@@ -71,7 +74,7 @@ def _task_description(protocol: Protocol | None) -> str:
 
 
 def export_session_bundle(
-    services: Any,
+    services: AppServices,
     *,
     session_id: str,
     out_dir: Path,

@@ -48,7 +48,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 from sqlalchemy import func, select
@@ -84,6 +84,9 @@ from server.trials.disk import (
 from server.trials.dryruns import dry_run_for, trip_text
 from server.trials.recording import read_recording, sha256_file
 from server.trials.runner import TrialResult, TrialRunner, TrialStartError
+
+if TYPE_CHECKING:  # the services hold the trial manager: a real import would climb a layer
+    from server.services import AppServices
 
 __all__ = ["TrialManager", "recorded_progress", "recover", "trial_public"]
 
@@ -162,7 +165,7 @@ def _pending_path(data_dir: Path, trial_id: str) -> Path:
 class TrialManager:
     """The trials of one server process (see the module docstring)."""
 
-    def __init__(self, services: Any) -> None:
+    def __init__(self, services: AppServices) -> None:
         self.services = services
         self._lock = threading.Lock()
         self._active: _Active | None = None
@@ -235,11 +238,6 @@ class TrialManager:
             logger.warning("refused start not audited (the data disk is full): %s", reason)
         raise error(reason)
 
-    def _controller_view(self) -> Any:
-        from server.api.routes.sessions import controller_view
-
-        return controller_view(self.services)
-
     # ------------------------------------------------------------------ start
     def start(self, *, session_id: str, protocol_id: str, actor: User) -> Trial:
         """Start a trial (see the module docstring); raises on refusal, nothing started."""
@@ -264,7 +262,7 @@ class TrialManager:
             protocol = get_protocol(session=s, protocol_id=protocol_id)
             body = ProtocolBody.model_validate(protocol.body)
             status = clinical.status
-            ready = readiness(session=s, clinical=clinical, controller=self._controller_view())
+            ready = readiness(session=s, clinical=clinical, controller=svc.controller_view())
             fit = s.execute(
                 select(Fit)
                 .where(Fit.session_id == session_id)
@@ -827,7 +825,7 @@ def _apply_outcome(t: Trial, outcome: dict[str, Any], data_dir: Path) -> None:
         t.recording_bytes = file.stat().st_size
 
 
-def _store_outcome(services: Any, data_dir: Path, outcome: dict[str, Any]) -> None:
+def _store_outcome(services: AppServices, data_dir: Path, outcome: dict[str, Any]) -> None:
     """Write a trial's outcome, its audit row and session event (one transaction)."""
     with services.db.writer() as s:
         t = s.get(Trial, outcome["trial_id"])
@@ -909,7 +907,7 @@ def _lost_from_ring(client: LinkClient | None, trial: Trial, after_tick: int) ->
     return int(np.count_nonzero(played))
 
 
-def recover(services: Any, *, client: LinkClient | None = None) -> list[str]:
+def recover(services: AppServices, *, client: LinkClient | None = None) -> list[str]:
     """Close the trials a dead server left unfinished; return their ids (see module doc).
 
     A trial with a pending-outcome file (its server could not store the outcome for want of
@@ -938,7 +936,7 @@ def _read_pending(data_dir: Path, trial_id: str) -> dict[str, Any] | None:
     return got if isinstance(got, dict) and got.get("trial_id") == trial_id else None
 
 
-def _recover(services: Any, client: LinkClient | None, data_dir: Path) -> list[str]:
+def _recover(services: AppServices, client: LinkClient | None, data_dir: Path) -> list[str]:
     closed: list[str] = []
     with services.db.writer() as s:
         rows = list(

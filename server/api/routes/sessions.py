@@ -14,7 +14,6 @@ from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
 from server.api.routing import api_router, light_read
 from server.crud import sessions as crud
-from server.domain import audit
 from server.schemas.common import NO_CONTROL_CHARS
 from server.schemas.session import (
     EventCreate,
@@ -29,25 +28,16 @@ from server.schemas.session import (
 )
 from server.services import AppServices
 
-__all__ = ["controller_view", "router"]
+__all__ = ["router"]
 
 router = api_router(prefix="/sessions", tags=["sessions"], responses=responses(AUTH, UNAVAILABLE))
 ReasonQuery = Annotated[str, StringConstraints(max_length=1000, pattern=NO_CONTROL_CHARS)]
 
 
-def controller_view(services: AppServices) -> crud.ControllerView:
-    """The controller's connection and fault state for readiness."""
-    if services.monitor is None:
-        return crud.ControllerView.unknown()
-    snap = services.monitor.snapshot()
-    return crud.ControllerView(
-        connected=snap.attached and snap.alive, latched_fault=snap.latched_fault
-    )
-
-
 def _controller_of(kwargs: Mapping[str, Any]) -> crud.ControllerView:
     """What a session's readiness reads besides the database (the read cache's ``vary``)."""
-    return controller_view(kwargs["services"])
+    services: AppServices = kwargs["services"]
+    return services.controller_view()
 
 
 @router.get("", response_model=SessionsPublic, summary="List sessions, newest first")
@@ -68,7 +58,7 @@ def list_sessions(
         skip=skip,
         limit=limit,
     )
-    view = controller_view(services)
+    view = services.controller_view()
     return SessionsPublic(
         data=crud.session_publics(session=session, rows=rows, controller=view),
         count=count,
@@ -90,7 +80,7 @@ def create_session(
         notes=body.notes,
     )
     session.commit()
-    return crud.session_public(session=session, clinical=s, controller=controller_view(services))
+    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.get(
@@ -101,7 +91,7 @@ def get_session(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> SessionPublic:
     s = crud.get_session(session=session, session_id=str(session_id))
-    return crud.session_public(session=session, clinical=s, controller=controller_view(services))
+    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.get(
@@ -115,7 +105,7 @@ def get_readiness(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> Readiness:
     s = crud.get_session(session=session, session_id=str(session_id))
-    return crud.readiness(session=session, clinical=s, controller=controller_view(services))
+    return crud.readiness(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.patch(
@@ -141,7 +131,7 @@ def update_session(
         operator_id=str(body.operator_id) if body.operator_id else None,
     )
     session.commit()
-    return crud.session_public(session=session, clinical=s, controller=controller_view(services))
+    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.post(
@@ -163,7 +153,7 @@ def close_session(
     )
     session.commit()
     services.anchor_audit("session.close")  # the head, with this close, outside the database
-    return crud.session_public(session=session, clinical=s, controller=controller_view(services))
+    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
 
 
 @router.delete(
@@ -220,18 +210,14 @@ def add_event(
     user: OperatorUser,
     services: ServicesDep,
 ) -> EventPublic:
-    s = crud.require_open(crud.get_session(session=session, session_id=str(session_id)))
-    ev = crud.add_event(
-        session=session, clinical=s, kind=body.kind, user=user, detail={"text": body.text}
-    )
-    audit.append(
+    s = crud.get_session(session=session, session_id=str(session_id))
+    ev = crud.add_note(
         session=session,
         key=services.audit_key,
+        clinical=s,
+        kind=body.kind,
         user=user,
-        action="session.note",
-        target_type="session",
-        target_id=s.id,
-        after={"event_id": ev.id, "text": body.text},
+        text=body.text,
     )
     session.commit()
     return crud.event_public(ev)
