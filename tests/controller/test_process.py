@@ -125,3 +125,25 @@ def test_a_bad_torque_loop_section_is_refused(tmp_path: Path, section: str, mess
     toml.write_text(EXAMPLE.read_text() + "\n" + section)
     with pytest.raises(ValueError, match=message):
         load_daq_config(toml)
+
+
+def test_limpact_controller_refuses_a_missing_design_in_one_line(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    toml = tmp_path / "st3.toml"
+    toml.write_text(EXAMPLE.read_text() + '\n[torque_loop]\ndesign = "missing.json"\n')
+    limpact = Path(sys.executable).with_name("limpact")
+    cmd = [str(limpact), "controller", "--backend", "daq", "--config", str(toml)]
+    out = subprocess.run(
+        [*cmd, "--station", "proc-missing", "--seconds", "1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert lines == [
+        f"limpact: error: torque-loop design '{tmp_path / 'missing.json'}' cannot be read: "
+        "No such file or directory"
+    ]
