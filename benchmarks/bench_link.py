@@ -34,7 +34,8 @@ _MAX_RECORDS = 2_000_000
 
 
 def _expected(ticks: np.ndarray | int, offsets: np.ndarray) -> np.ndarray:
-    return np.asarray(ticks, dtype=float)[..., None] + offsets
+    out: np.ndarray = np.asarray(ticks, dtype=float)[..., None] + offsets
+    return out
 
 
 def _percentiles_us(ns: np.ndarray) -> tuple[float, float, float]:

@@ -181,7 +181,7 @@ def _settings(args: argparse.Namespace) -> object:
 def _read_password(args: argparse.Namespace) -> str:
     if args.password_file is not None:
         try:
-            text = args.password_file.read_text()
+            text: str = args.password_file.read_text()
         except OSError as exc:
             raise ValueError(
                 f"--password-file {str(args.password_file)!r} cannot be read: {exc.strerror}"
