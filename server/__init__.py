@@ -1,8 +1,9 @@
 """LIMPACT server: clinical record, authentication, audit trail and the operator API.
 
-``server.app.create_app`` builds the FastAPI app; ``server.cli.main`` is ``limpact serve``,
-``limpact user`` and ``limpact audit``. The server imports the controller's pure modules
-(device, anthropometry, link, safety); the controller never imports the server.
+Layers, top to bottom (import-linter contracts in pyproject.toml): ``cli``/``roles_doc``,
+``app`` (``create_app``), ``api``, ``services``, ``exports``/``trials``/``station``, ``crud``,
+``domain``, ``schemas``/``core``/``db``. The server imports the controller's public modules
+(device, anthropometry, commands, the link, safety, protocols); never the other way.
 """
 
 __all__ = ["__version__"]

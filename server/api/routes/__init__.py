@@ -1,0 +1,2 @@
+"""The API's routers, one module per resource (mounted under /api/v1 by server.api.main).
+"""
