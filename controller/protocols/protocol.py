@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -42,6 +43,7 @@ __all__ = [
     "POSITION_KINDS",
     "TORQUE_KINDS",
     "Block",
+    "BlockKind",
     "CompiledProgram",
     "Event",
     "Problem",
@@ -52,17 +54,36 @@ __all__ = [
     "validate",
 ]
 
-TORQUE_KINDS = ("torque_prbs", "torque_multisine", "zero_impedance", "rest")
-POSITION_KINDS = ("ramp_and_hold", "cycloid", "hold", "rest")
-BLOCK_KINDS = (
-    "torque_prbs",
-    "torque_multisine",
-    "ramp_and_hold",
-    "cycloid",
-    "zero_impedance",
-    "hold",
-    "rest",
+
+class BlockKind(StrEnum):
+    """What a :class:`Block` is: the one list of block kinds (the server's wire names too)."""
+
+    TORQUE_PRBS = "torque_prbs"
+    TORQUE_MULTISINE = "torque_multisine"
+    RAMP_AND_HOLD = "ramp_and_hold"
+    CYCLOID = "cycloid"
+    ZERO_IMPEDANCE = "zero_impedance"
+    HOLD = "hold"
+    REST = "rest"
+
+
+#: Every block kind, as plain strings, in the enum's order.
+BLOCK_KINDS = tuple(k.value for k in BlockKind)
+#: The kinds of a torque protocol and of a position protocol (rest belongs to both).
+TORQUE_KINDS: tuple[str, ...] = (
+    BlockKind.TORQUE_PRBS,
+    BlockKind.TORQUE_MULTISINE,
+    BlockKind.ZERO_IMPEDANCE,
+    BlockKind.REST,
 )
+POSITION_KINDS: tuple[str, ...] = (
+    BlockKind.RAMP_AND_HOLD,
+    BlockKind.CYCLOID,
+    BlockKind.HOLD,
+    BlockKind.REST,
+)
+#: Blocks given by their duration alone (no joints, no signal): the arm free, held or at rest.
+_DURATION_ONLY_KINDS = (BlockKind.ZERO_IMPEDANCE, BlockKind.HOLD, BlockKind.REST)
 #: Longest program (the controller's program buffer holds 300 s at 1 kHz).
 MAX_PROGRAM_S = 300.0
 #: Fastest reference a protocol may ask for (the paper reached 6.5 rad/s with the dummy arm).
@@ -76,7 +97,7 @@ TAIL_S = 0.5
 
 @dataclass(frozen=True)
 class Block:
-    """One block of a protocol. Which fields matter depends on ``kind``.
+    """One block of a protocol. Which fields matter depends on ``kind`` (a :class:`BlockKind`).
 
     torque_prbs: joints, amplitude (N m, the +/- level), prbs_bits, bit_period_s, periods.
     torque_multisine: joints, amplitude (N m, the peak), f_min_hz, f_max_hz, period_s, phase,
@@ -191,7 +212,7 @@ class CompiledProgram:
 
 def protocol_mode(protocol: Protocol) -> Mode:
     """TORQUE for a torque protocol, POSITION for a position protocol (rest-only: TORQUE)."""
-    kinds = {b.kind for b in protocol.blocks} - {"rest"}
+    kinds = {b.kind for b in protocol.blocks} - {BlockKind.REST}
     if kinds and kinds <= set(POSITION_KINDS):
         return Mode.POSITION
     return Mode.TORQUE
@@ -270,8 +291,8 @@ def validate(protocol: Protocol, limits: SafetyLimits | None = None) -> list[Pro
         c.add("blocks", [], "at least one block", "a protocol needs at least one block")
     c.integer("seed", protocol.seed, 0, 2**31 - 1)
     kinds = {b.kind for b in protocol.blocks if isinstance(b.kind, str)}
-    torque = kinds & (set(TORQUE_KINDS) - {"rest"})
-    position = kinds & (set(POSITION_KINDS) - {"rest"})
+    torque = kinds & (set(TORQUE_KINDS) - {BlockKind.REST})
+    position = kinds & (set(POSITION_KINDS) - {BlockKind.REST})
     if torque and position:
         for i, b in enumerate(protocol.blocks):
             if b.kind in position:
@@ -332,7 +353,7 @@ def _validate_block(
         return 0.0
     reps = c.integer(f"{p}.repetitions", b.repetitions, 1, 1000) or 1
     rest_after = c.rng(f"{p}.rest_after_s", b.rest_after_s, 0.0, 600.0, "s") or 0.0
-    if b.kind == "hold" and not position_protocol:
+    if b.kind == BlockKind.HOLD and not position_protocol:
         c.add(
             f"{p}.kind",
             b.kind,
@@ -340,7 +361,7 @@ def _validate_block(
             "'hold' is a position block; use 'zero_impedance' in a torque protocol",
         )
     joints: list[int] = []
-    needs_joints = b.kind not in ("zero_impedance", "hold", "rest")
+    needs_joints = b.kind not in _DURATION_ONLY_KINDS
     if needs_joints:
         if not b.joints:
             c.add(f"{p}.joints", list(b.joints), "one or more of 1, 2, 3, 4")
@@ -352,9 +373,9 @@ def _validate_block(
         if len(set(joints)) != len(joints):
             c.add(f"{p}.joints", list(b.joints), "each joint at most once")
     duration = 0.0
-    if b.kind in ("zero_impedance", "hold", "rest"):
+    if b.kind in _DURATION_ONLY_KINDS:
         duration = c.whole(f"{p}.duration_s", b.duration_s, DT_S, MAX_PROGRAM_S) or 0.0
-    elif b.kind == "torque_prbs":
+    elif b.kind == BlockKind.TORQUE_PRBS:
         bits = c.integer(f"{p}.prbs_bits", b.prbs_bits, 2, 16)
         bit_s = c.whole(f"{p}.bit_period_s", b.bit_period_s, DT_S, 1.0)
         periods = c.integer(f"{p}.periods", b.periods, 1, 100)
@@ -365,7 +386,7 @@ def _validate_block(
         if bits and bit_s and periods:
             duration = (2**bits - 1) * bit_s * periods
         _check_fades(c, p, b, duration)
-    elif b.kind == "torque_multisine":
+    elif b.kind == BlockKind.TORQUE_MULTISINE:
         period = c.whole(f"{p}.period_s", b.period_s, 0.01, 600.0)
         fmax = c.rng(f"{p}.f_max_hz", b.f_max_hz, 0.0, 0.5 / DT_S, "Hz", lo_open=True)
         fmin = c.rng(f"{p}.f_min_hz", b.f_min_hz, 0.0, 0.5 / DT_S, "Hz")
@@ -394,7 +415,7 @@ def _validate_block(
             c.add(f"{p}.amplitude", b.amplitude, f"0 < |x| <= {signals.MAX_AMPLITUDE_RAD:.3f} rad")
             amp = None
         hold = c.whole(f"{p}.hold_s", b.hold_s, 0.0, 600.0)
-        if b.kind == "ramp_and_hold":
+        if b.kind == BlockKind.RAMP_AND_HOLD:
             vel = c.rng(
                 f"{p}.velocity_rad_s",
                 b.velocity_rad_s,
@@ -448,12 +469,12 @@ def _block_segment(
     """(ref_q, ref_qd, ref_tau) of one repetition of one block, without its rest."""
     dt = DT_S
     joints = [j - 1 for j in b.joints]
-    if b.kind in ("zero_impedance", "hold", "rest"):
+    if b.kind in _DURATION_ONLY_KINDS:
         n = round(b.duration_s / dt)
         q = np.tile(pose, (n, 1))
         return q, np.zeros((n, N_JOINTS)), np.zeros((n, N_JOINTS))
-    if b.kind in ("torque_prbs", "torque_multisine"):
-        if b.kind == "torque_prbs":
+    if b.kind in (BlockKind.TORQUE_PRBS, BlockKind.TORQUE_MULTISINE):
+        if b.kind == BlockKind.TORQUE_PRBS:
             base = signals.prbs(
                 b.prbs_bits, b.amplitude, bit_period_s=b.bit_period_s, periods=b.periods
             )
@@ -493,7 +514,7 @@ def _block_segment(
             tau[:, j] = col
         return np.tile(pose, (n, 1)), np.zeros((n, N_JOINTS)), tau
     # position movements, relative to the pose
-    if b.kind == "ramp_and_hold":
+    if b.kind == BlockKind.RAMP_AND_HOLD:
         pos, vel = signals.ramp_and_hold(
             b.amplitude, b.velocity_rad_s, b.hold_s, return_to_start=b.return_to_start
         )
