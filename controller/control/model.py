@@ -42,16 +42,14 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike
 
-from controller.anthropometry import ArmLoad, SegmentLoad, rescue_dummy_arm
+from controller.anthropometry import ArmLoad, SegmentLoad, _check_lengths, rescue_dummy_arm
 from controller.checks import check_range
 from controller.device import (
-    FOREARM_RANGE_M,
     JOINT_NAMES,
     MAX_TORQUE_NM,
     N_JOINTS,
     ROM_MAX_RAD,
     ROM_MIN_RAD,
-    UPPER_ARM_RANGE_M,
 )
 
 __all__ = [
@@ -189,12 +187,6 @@ _MOTOR_LENGTH_M = 0.08
 def _motor(name: str, body: str, com: tuple[float, float, float], axis: int) -> MassPart:
     inertia = _cylinder(_MOTOR_KG, _MOTOR_RADIUS_M, _MOTOR_LENGTH_M, axis)
     return MassPart(name, body, _MOTOR_KG, com, inertia)
-
-
-def _check_lengths(upper_arm_m: float, forearm_m: float) -> tuple[float, float]:
-    lu = check_range("upper_arm_m", upper_arm_m, *UPPER_ARM_RANGE_M, "m")
-    lf = check_range("forearm_m", forearm_m, *FOREARM_RANGE_M, "m")
-    return lu, lf
 
 
 def exo_mass_table(upper_arm_m: float = 0.30, forearm_m: float = 0.22) -> tuple[MassPart, ...]:

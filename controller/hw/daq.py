@@ -53,7 +53,7 @@ import numpy as np
 from controller.backend import ActuatorCommand, SensorFrame
 from controller.checks import check_range
 from controller.device import DT_S, JOINT_NAMES, N_JOINTS, RATE_HZ
-from controller.hw.config import DaqConfig, load_daq_config
+from controller.hw.config import DaqConfig, _device_of, load_daq_config
 
 __all__ = [
     "NIDAQMX_VERSION",
@@ -136,10 +136,6 @@ def _first_line(exc: BaseException) -> str:
 def _error_code(exc: BaseException) -> int | None:
     code = getattr(exc, "error_code", None)
     return int(code) if isinstance(code, int) else None
-
-
-def _device_of(channel: str) -> str:
-    return channel.split("/", 1)[0]
 
 
 def _group_by_device(
