@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.backend import ActuatorCommand, SensorFrame
+from controller.backend import ActuatorCommand
 from controller.checks import check_int_range, check_positive, check_range
 from controller.commands import REQUEST_KINDS, Request
 from controller.device import (
@@ -459,16 +459,6 @@ class SafetyInputs:
         """Chamber B pressure, Pa."""
         return self._rows[_ROW_PB]
 
-    def load_frame(self, frame: SensorFrame) -> None:
-        """Copy the raw sensor fields of ``frame`` (angles, pressures, supply, e-stop)."""
-        v = self._values
-        v[_ROW_MOTOR] = frame.motor_angle_rad
-        v[_ROW_POT] = frame.potentiometer_angle_rad
-        v[_ROW_PA] = frame.pressure_a_pa
-        v[_ROW_PB] = frame.pressure_b_pa
-        self.supply_pressure_pa = frame.supply_pressure_pa
-        self.estop_pressed = frame.estop_pressed
-
 
 def _fmt_quantity(value: float, unit: str) -> str:
     if unit == "rad":
@@ -801,11 +791,6 @@ class SafetyLayer:
     def faults(self) -> tuple[FaultRecord, ...]:
         """Every fault since the last reset, in the order they tripped."""
         return tuple(self._faults)
-
-    @property
-    def late_streak(self) -> int:
-        """Late ticks in a row so far."""
-        return self._late_streak
 
     def describe(self) -> str:
         """The state and the faults since the last reset, first fault first, one line."""

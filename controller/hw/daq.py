@@ -520,11 +520,6 @@ class DaqBackend:
         return self._stiffness.copy()
 
     @property
-    def motor_encoder_offset_rad(self) -> np.ndarray:
-        """Offset added to the motor encoders (set from the potentiometers at the first read)."""
-        return self._motor_offset_rad.copy()
-
-    @property
     def closed(self) -> bool:
         """True after :meth:`close`."""
         return self._closed

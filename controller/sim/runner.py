@@ -77,10 +77,6 @@ class RunLog:
         return block if block.shape[1] > 1 else block[:, 0]
 
     @property
-    def t_s(self) -> np.ndarray:
-        return self.ticks * DT_S
-
-    @property
     def ref_q_rad(self) -> np.ndarray:
         return self.channel("ref_q")
 
