@@ -53,7 +53,7 @@ import numpy as np
 from controller.backend import ActuatorCommand, SensorFrame
 from controller.checks import check_range
 from controller.device import DT_S, JOINT_NAMES, N_JOINTS, RATE_HZ
-from controller.hw.config import DaqConfig, load_daq_config
+from controller.hw.config import DaqConfig, _device_of, load_daq_config
 
 __all__ = [
     "NIDAQMX_VERSION",
@@ -136,10 +136,6 @@ def _first_line(exc: BaseException) -> str:
 def _error_code(exc: BaseException) -> int | None:
     code = getattr(exc, "error_code", None)
     return int(code) if isinstance(code, int) else None
-
-
-def _device_of(channel: str) -> str:
-    return channel.split("/", 1)[0]
 
 
 def _group_by_device(
@@ -522,11 +518,6 @@ class DaqBackend:
     def spring_stiffness_nm_per_rad(self) -> np.ndarray:
         """Calibrated spring stiffness per joint, N m/rad (a copy): torque = k * deflection."""
         return self._stiffness.copy()
-
-    @property
-    def motor_encoder_offset_rad(self) -> np.ndarray:
-        """Offset added to the motor encoders (set from the potentiometers at the first read)."""
-        return self._motor_offset_rad.copy()
 
     @property
     def closed(self) -> bool:
