@@ -35,6 +35,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from controller.commands import CommandKind
+from controller.protocols.dryrun import DryRunReport
 from controller.rt.link import LinkClient, LinkError
 from server.core.config import Settings
 from server.core.errors import InvalidError
@@ -69,7 +70,7 @@ from server.station.monitor import (
     take_station_lock,
 )
 from server.station.supervisor import ControllerSupervisor, RestartRefusedError
-from server.trials.dryruns import DryRunCache, DryRunner, DryRunReport, dry_run_for
+from server.trials.dryruns import DryRunCache, DryRunner, dry_run_for
 from server.trials.manager import TrialManager, recover
 
 __all__ = [

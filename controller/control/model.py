@@ -446,9 +446,13 @@ class ExoModel:
         converted, a wrong size raises ``ValueError``. Returns a new array.
         """
         try:  # the tick's float64 (4,) arrays go straight to pinocchio
-            return pin.computeGeneralizedGravity(self.model, self.data, q)
+            result: np.ndarray = pin.computeGeneralizedGravity(self.model, self.data, q)
+            return result
         except (TypeError, ValueError):  # wrong type or size: convert, or say what is wrong
-            return pin.computeGeneralizedGravity(self.model, self.data, _as_joint_vector(q, "q"))
+            result = pin.computeGeneralizedGravity(
+                self.model, self.data, _as_joint_vector(q, "q")
+            )
+            return result
 
     def forward_dynamics(self, q: ArrayLike, v: ArrayLike, tau: ArrayLike) -> np.ndarray:
         """Joint accelerations (rad/s^2), shape (4,), from angles, velocities and torques (ABA).
@@ -458,15 +462,17 @@ class ExoModel:
         q : joint angles (rad); v : joint velocities (rad/s); tau : joint torques (N m)
         """
         try:
-            return pin.aba(self.model, self.data, q, v, tau)
+            result: np.ndarray = pin.aba(self.model, self.data, q, v, tau)
+            return result
         except (TypeError, ValueError):
-            return pin.aba(
+            result = pin.aba(
                 self.model,
                 self.data,
                 _as_joint_vector(q, "q"),
                 _as_joint_vector(v, "v"),
                 _as_joint_vector(tau, "tau"),
             )
+            return result
 
     # --- other dynamics and kinematics -----------------------------------------------------
 
@@ -474,13 +480,15 @@ class ExoModel:
         """Joint-space mass matrix M(q) (kg m^2), shape (4, 4), symmetric."""
         # pinocchio's Python binding fills both triangles (the C++ call only the upper one);
         # tests/controller/control/test_model.py checks the symmetry.
-        return pin.crba(self.model, self.data, _as_joint_vector(q, "q"))
+        result: np.ndarray = pin.crba(self.model, self.data, _as_joint_vector(q, "q"))
+        return result
 
     def nonlinear_effects(self, q: ArrayLike, v: ArrayLike) -> np.ndarray:
         """Coriolis, centrifugal and gravity torques C(q, v) v + G(q) (N m), shape (4,)."""
-        return pin.nonLinearEffects(
+        result: np.ndarray = pin.nonLinearEffects(
             self.model, self.data, _as_joint_vector(q, "q"), _as_joint_vector(v, "v")
         )
+        return result
 
     def wrist_position(self, q: ArrayLike) -> np.ndarray:
         """Position of the wrist frame in the world frame (m), shape (3,)."""

@@ -417,47 +417,56 @@ class SafetyInputs:
     @property
     def q_rad(self) -> np.ndarray:
         """Joint angle, rad."""
-        return self._rows[_ROW_Q]
+        result: np.ndarray = self._rows[_ROW_Q]
+        return result
 
     @property
     def qd_rad_s(self) -> np.ndarray:
         """Joint velocity, rad/s."""
-        return self._rows[_ROW_QD]
+        result: np.ndarray = self._rows[_ROW_QD]
+        return result
 
     @property
     def torque_nm(self) -> np.ndarray:
         """Measured spring torque, N m."""
-        return self._rows[_ROW_TAU]
+        result: np.ndarray = self._rows[_ROW_TAU]
+        return result
 
     @property
     def torque_cmd_nm(self) -> np.ndarray:
         """Commanded joint torque, N m."""
-        return self._rows[_ROW_TAU_CMD]
+        result: np.ndarray = self._rows[_ROW_TAU_CMD]
+        return result
 
     @property
     def q_ref_rad(self) -> np.ndarray:
         """Reference joint angle, rad (the jam check's position error is ``q_ref - q``)."""
-        return self._rows[_ROW_Q_REF]
+        result: np.ndarray = self._rows[_ROW_Q_REF]
+        return result
 
     @property
     def motor_angle_rad(self) -> np.ndarray:
         """Motor angle from the encoder, rad."""
-        return self._rows[_ROW_MOTOR]
+        result: np.ndarray = self._rows[_ROW_MOTOR]
+        return result
 
     @property
     def pot_angle_rad(self) -> np.ndarray:
         """Motor angle from the redundant potentiometer, rad."""
-        return self._rows[_ROW_POT]
+        result: np.ndarray = self._rows[_ROW_POT]
+        return result
 
     @property
     def pressure_a_pa(self) -> np.ndarray:
         """Chamber A pressure, Pa."""
-        return self._rows[_ROW_PA]
+        result: np.ndarray = self._rows[_ROW_PA]
+        return result
 
     @property
     def pressure_b_pa(self) -> np.ndarray:
         """Chamber B pressure, Pa."""
-        return self._rows[_ROW_PB]
+        result: np.ndarray = self._rows[_ROW_PB]
+        return result
 
 
 def _fmt_quantity(value: float, unit: str) -> str:
@@ -1223,7 +1232,8 @@ class SafetyLayer:
                 + ", ".join(REQUEST_KINDS)
             )
         try:
-            return handler(self, tick, program_checked)
+            result: tuple[bool, str] = handler(self, tick, program_checked)
+            return result
         except Exception as exc:  # a request must never crash the tick
             self._latch_internal(type(exc).__name__, tick)
             return False, f"{kind} failed in {self._state.name}: internal error {exc!r}"

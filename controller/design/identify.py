@@ -86,11 +86,13 @@ class FrequencyResponse:
 
     @property
     def gain_db(self) -> np.ndarray:
-        return 20.0 * np.log10(np.maximum(np.abs(self.response), 1e-300))
+        result: np.ndarray = 20.0 * np.log10(np.maximum(np.abs(self.response), 1e-300))
+        return result
 
     @property
     def phase_deg(self) -> np.ndarray:
-        return np.rad2deg(np.unwrap(np.angle(self.response)))
+        result: np.ndarray = np.rad2deg(np.unwrap(np.angle(self.response)))
+        return result
 
     def log_smoothed(self, bins_per_decade: int = 40) -> FrequencyResponse:
         """Average the complex response and the coherence in logarithmic frequency bins.

@@ -178,11 +178,13 @@ class EncoderConfig:
         """Signed radians of the measured shaft per counter tick, shape (4,)."""
         sign = np.array(self.sign, dtype=float)
         ratio = np.array(self.pulley_ratio, dtype=float)
-        return sign * (2.0 * math.pi) / (self.ticks_per_rev * ratio)
+        result: np.ndarray = sign * (2.0 * math.pi) / (self.ticks_per_rev * ratio)
+        return result
 
     def ticks_to_rad(self, ticks: np.ndarray | Sequence[float]) -> np.ndarray:
         """Convert counter readings (ticks, shape (4,)) to angles (rad, shape (4,))."""
-        return np.asarray(ticks, dtype=float) * self.rad_per_tick
+        result: np.ndarray = np.asarray(ticks, dtype=float) * self.rad_per_tick
+        return result
 
 
 @dataclass(frozen=True)
@@ -207,14 +209,16 @@ class AnalogInputGroupConfig:
         if self.kind != "potentiometer":
             raise ValueError(f"volts_to_rad is for potentiometers; this group is {self.kind!r}")
         v = np.asarray(volts, dtype=float)
-        return np.array(self.gain) * (v - np.array(self.offset))
+        result: np.ndarray = np.array(self.gain) * (v - np.array(self.offset))
+        return result
 
     def volts_to_pa(self, volts: np.ndarray | Sequence[float]) -> np.ndarray:
         """Pressure-sensor volts -> pressure in Pa: ``scale * v + offset``."""
         if self.kind != "pressure":
             raise ValueError(f"volts_to_pa is for pressure sensors; this group is {self.kind!r}")
         v = np.asarray(volts, dtype=float)
-        return np.array(self.gain) * v + np.array(self.offset)
+        result: np.ndarray = np.array(self.gain) * v + np.array(self.offset)
+        return result
 
 
 @dataclass(frozen=True)
@@ -279,7 +283,8 @@ class DaqConfig:
 
     def spring_torque_nm(self, deflection_rad: np.ndarray | Sequence[float]) -> np.ndarray:
         """Joint torque from spring deflection: ``stiffness * deflection`` (N m, shape (4,))."""
-        return self.stiffness_array * np.asarray(deflection_rad, dtype=float)
+        result: np.ndarray = self.stiffness_array * np.asarray(deflection_rad, dtype=float)
+        return result
 
 
 # --------------------------------------------------------------------------------------------

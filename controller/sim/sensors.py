@@ -67,7 +67,8 @@ class SensorModel:
             self._i = 0
         row = self._noise[self._i]
         self._i += 1
-        return row
+        result: np.ndarray = row
+        return result
 
     @staticmethod
     def _quantise(angle_rad: np.ndarray) -> np.ndarray:
@@ -76,7 +77,8 @@ class SensorModel:
     def spring_torque(self, torque_nm: np.ndarray, stiffness: np.ndarray) -> np.ndarray:
         """Measured torque of a spring carrying ``torque_nm`` (N m), through the encoder."""
         noise = self._next_noise()[4]
-        return self._quantise(torque_nm / stiffness + noise) * stiffness
+        result: np.ndarray = self._quantise(torque_nm / stiffness + noise) * stiffness
+        return result
 
     def fill(self, frame: SensorFrame, truth: np.ndarray, supply_pressure_pa: float) -> None:
         """Write one sample of every sensor into ``frame`` from the (5, 4) true values."""
