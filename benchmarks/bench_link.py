@@ -1,4 +1,4 @@
-"""Benchmark of the shared-memory link (controller/rt/link.py) between real processes.
+"""Benchmark of the shared-memory link (controller/rt/link/) between real processes.
 
 A writer process (the controller's side) publishes ``--samples`` samples, at full speed
 (``--rate-hz 0``, the default) or paced at ``--rate-hz``. Two reader processes attach as the

@@ -6,7 +6,7 @@ offline runner alike (dry-runs and experiments go through exactly this code)::
     sensors -> controller.measure -> safety.check -> (mode from the safety state,
     program sample, soft walls) -> controller.compute -> safety.enforce -> actuators
 
-Operator commands arrive as (kind, payload) pairs (:class:`~controller.rt.link.CommandKind` and a
+Operator commands arrive as (kind, payload) pairs (:class:`~controller.commands.CommandKind` and a
 float64 payload, as the shared-memory mailbox carries them) through :meth:`Station.handle`,
 which validates them, asks the safety layer, and answers ``(accepted, reason)``; it never raises.
 What the station does in each safety state:

@@ -1,4 +1,4 @@
-"""Tests of the shared-memory link (controller/rt/link.py) with real processes and /dev/shm."""
+"""Tests of the shared-memory link (controller/rt/link/) with real processes and /dev/shm."""
 
 from __future__ import annotations
 
@@ -15,18 +15,19 @@ from typing import Any
 import numpy as np
 import pytest
 
+from controller.commands import CommandKind
 from controller.rt.link import (
     COMMAND_PAYLOAD_LEN,
     LAYOUT_VERSION,
     MAGIC,
     REASON_MAX_BYTES,
-    CommandKind,
     ControllerLink,
     LayoutMismatchError,
     LinkClient,
     LinkError,
     ProgramUnavailableError,
     StationBusyError,
+    TripSnapshot,
     check_station,
     segment_path,
 )
@@ -739,7 +740,7 @@ def test_black_box_freeze_and_read(link: ControllerLink) -> None:
     publish_range(link, range(500))
     assert link.freeze_blackbox(499) == 500  # fewer samples than the box holds
     box = client.read_blackbox()
-    assert box is not None and box.trip_tick == 499
+    assert isinstance(box, TripSnapshot) and box.trip_tick == 499
     np.testing.assert_array_equal(box.ticks, np.arange(500))
     publish_range(link, range(500, 20_000))  # the ring wraps
     assert link.freeze_blackbox(19_990) == 2000
@@ -749,6 +750,17 @@ def test_black_box_freeze_and_read(link: ControllerLink) -> None:
     np.testing.assert_array_equal(box.ticks, np.arange(18_000, 20_000))
     np.testing.assert_array_equal(box.samples, expected(box.ticks))
     client.detach()
+
+
+def test_the_package_re_exports_each_side() -> None:
+    import controller.rt.link as link_pkg
+    from controller.rt.link import client, layout, writer
+
+    assert link_pkg.ControllerLink is writer.ControllerLink
+    assert link_pkg.LinkClient is client.LinkClient
+    for name in layout.__all__:
+        assert getattr(link_pkg, name) is getattr(layout, name)
+    assert set(link_pkg.__all__) == {*layout.__all__, "ControllerLink", "LinkClient"}
 
 
 def test_close_removes_the_segment(station: str) -> None:
