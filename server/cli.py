@@ -15,7 +15,7 @@ commands, and what a command needs (FastAPI, SQLAlchemy, pydantic) is imported w
     limpact user list
     limpact audit verify [--anchor FILE] [--anchor-key-file FILE] [--anchor-from FILE.zip ...]
                          [--require-anchor]
-    limpact export --out FILE.zip [--patient CODE ...]   (server/exports/portable.py,
+    limpact export --out FILE.zip [--patient CODE ...]   (server/exports/portable/,
     docs/export.md)
     limpact import FILE.zip                               (into an empty installation)
 

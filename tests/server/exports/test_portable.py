@@ -1,4 +1,4 @@
-"""``limpact export`` / ``limpact import`` (server/exports/portable.py) on SQLite and PostgreSQL.
+"""``limpact export`` / ``limpact import`` (server/exports/portable/) on SQLite and PostgreSQL.
 
 A source installation is filled through the API (patients, sessions, fits, don checklists,
 notes) plus protocol and trial rows written directly with real recordings
@@ -647,3 +647,16 @@ def test_cli_export_and_import_exit_codes_progress_and_user_mapping(
     assert err.startswith("limpact: error: the target installation is not empty")
     assert main(["import", str(tmp_path / "nope.zip"), "--data-dir", str(target_dir)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_the_package_re_exports_each_direction() -> None:
+    import server.exports.portable as portable
+    from server.exports.portable import export, importer, manifest
+
+    assert portable.export_archive is export.export_archive
+    assert portable.import_archive is importer.import_archive
+    assert portable.read_manifest is manifest.read_manifest
+    for module in (manifest, export, importer):
+        for name in module.__all__:
+            assert getattr(portable, name) is getattr(module, name)
+    assert set(portable.__all__) == {*manifest.__all__, *export.__all__, *importer.__all__}
