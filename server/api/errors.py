@@ -132,17 +132,19 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(InvalidError)
     async def _invalid(_: Request, exc: InvalidError) -> JSONResponse:
         if isinstance(exc, ProblemsError):
-            items = [
-                {
-                    "loc": list(loc),
-                    "msg": msg,
-                    "type": exc.kind,
-                    "field": ".".join(map(str, loc)),
-                    "input": _plain(value),
-                    "ctx": {"allowed": allowed},
-                }
-                for loc, msg, value, allowed in exc.problems
-            ]
+            items = []
+            for problem in exc.problems:
+                at = exc.loc_of(problem)
+                items.append(
+                    {
+                        "loc": list(at),
+                        "msg": problem.message,
+                        "type": exc.kind,
+                        "field": ".".join(map(str, at)),
+                        "input": _plain(problem.value),
+                        "ctx": {"allowed": problem.allowed},
+                    }
+                )
             return JSONResponse(status_code=422, content={"detail": items})
         loc = list(exc.loc)
         item = {"loc": loc, "msg": exc.message, "type": exc.kind, "field": ".".join(map(str, loc))}

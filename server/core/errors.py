@@ -9,6 +9,10 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # a type of the wire, for the annotations only
+    from server.schemas.protocol import ProtocolProblem
 
 __all__ = [
     "ConflictError",
@@ -57,13 +61,21 @@ class InvalidError(ServerError):
 class ProblemsError(InvalidError):
     """Several values that break the rules at once (a protocol): every one is reported.
 
-    ``problems`` are ``(loc, message, value, allowed)`` tuples; the first one is ``loc``.
+    ``problems`` are :class:`~server.schemas.protocol.ProtocolProblem`; the location of one is
+    ``prefix`` and then its dotted ``field`` (:meth:`loc_of`); the first one's is ``loc``.
     """
 
     def __init__(
-        self, problems: Sequence[tuple[Sequence[str | int], str, object, str]], kind: str
+        self, problems: Sequence[ProtocolProblem], kind: str, prefix: Sequence[str | int]
     ) -> None:
-        first = problems[0]
+        self.problems = list(problems)
+        self.prefix = tuple(prefix)
+        first = self.problems[0]
         more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
-        super().__init__(first[0], f"{first[1]}{more}", kind)
-        self.problems = [(tuple(loc), msg, value, allowed) for loc, msg, value, allowed in problems]
+        super().__init__(self.loc_of(first), f"{first.message}{more}", kind)
+
+    def loc_of(self, problem: ProtocolProblem) -> tuple[str | int, ...]:
+        """Where ``problem`` is in the request: ``prefix`` + its field (``blocks.0.x`` ->
+        ``"blocks", 0, "x"``)."""
+        parts = (int(x) if x.isdigit() else x for x in problem.field.split("."))
+        return (*self.prefix, *parts)

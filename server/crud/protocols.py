@@ -14,13 +14,14 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from controller.control.safety import SafetyLimits
+from controller.protocols.protocol import compile_protocol
 from server.core.errors import InvalidError, NotFoundError, ProblemsError
 from server.crud.fits import fit_to_check_against
 from server.crud.sessions import get_session
 from server.db.models import Protocol, User, utcnow
 from server.domain import audit
-from server.domain.protocols import Checked, WireProblem, check, session_limits, to_body
-from server.schemas.protocol import ProtocolBody, ProtocolPublic, ValidationPublic
+from server.domain.protocols import Checked, check, session_limits, to_body
+from server.schemas.protocol import ProtocolBody, ProtocolProblem, ProtocolPublic, ValidationPublic
 
 __all__ = [
     "ProtocolInvalidError",
@@ -38,33 +39,15 @@ __all__ = [
 class ProtocolInvalidError(ProblemsError):
     """A protocol with problems; the API answers 422 with every problem."""
 
-    def __init__(self, problems: list[WireProblem], prefix: tuple[str, ...] = ("body",)) -> None:
-        super().__init__(
-            [((*prefix, *_loc(p.field)), p.message, p.value, p.allowed) for p in problems],
-            "protocol_invalid",
-        )
-        self.wire_problems = problems
-
-
-def _loc(field: str) -> list[str | int]:
-    return [int(x) if x.isdigit() else x for x in field.split(".")]
+    def __init__(
+        self, problems: list[ProtocolProblem], prefix: tuple[str, ...] = ("body",)
+    ) -> None:
+        super().__init__(problems, "protocol_invalid", prefix)
 
 
 def protocol_public(p: Protocol) -> ProtocolPublic:
     """The API view of a stored protocol version."""
-    return ProtocolPublic(
-        id=p.id,
-        name=p.name,
-        version=p.version,
-        description=p.description,
-        kind=p.kind,  # type: ignore[arg-type]
-        duration_s=p.duration_s,
-        builtin=p.builtin,
-        locked=p.locked,
-        created_at=p.created_at,
-        created_by=p.created_by,
-        body=ProtocolBody.model_validate(p.body),
-    )
+    return ProtocolPublic.model_validate(p)
 
 
 def _checked(body: ProtocolBody) -> Checked:
@@ -75,8 +58,8 @@ def _checked(body: ProtocolBody) -> Checked:
 
 
 def _duration(c: Checked) -> float:
-    from controller.protocols.protocol import compile_protocol
-
+    """How long the checked protocol plays (its compiled program; the one place it is worked
+    out: stored with each version, answered by a validation)."""
     assert c.protocol is not None
     return compile_protocol(c.protocol).duration_s
 

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from server.core.errors import ConflictError, InvalidError, NotFoundError
 from server.core.roles import Role
 from server.db.models import (
+    UNFINISHED,
     Checklist,
     ChecklistStep,
     ClinicalSession,
@@ -130,7 +131,7 @@ def add_note(
 
 def event_public(ev: SessionEvent) -> EventPublic:
     """The API view of an event."""
-    return EventPublic(id=ev.id, ts=ev.ts, kind=ev.kind, user_id=ev.user_id, detail=ev.detail)
+    return EventPublic.model_validate(ev)
 
 
 def list_events(
@@ -271,7 +272,7 @@ def _refuse_if_trials(
 ) -> None:
     cond = Trial.session_id == clinical.id
     if running_only:
-        cond = cond & Trial.status.in_(("starting", "running"))
+        cond = cond & Trial.status.in_(UNFINISHED)
     n = session.execute(select(func.count()).select_from(Trial).where(cond)).scalar_one()
     if n:
         what = (

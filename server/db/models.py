@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import datetime as dt
 import uuid
+from enum import StrEnum
 from typing import Any, ClassVar
 
 from sqlalchemy import (
@@ -36,6 +37,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
 
 __all__ = [
+    "UNFINISHED",
     "AuditEntry",
     "AuditHead",
     "AuthSession",
@@ -48,6 +50,7 @@ __all__ = [
     "Protocol",
     "SessionEvent",
     "Trial",
+    "TrialStatus",
     "UTCDateTime",
     "User",
     "new_id",
@@ -63,6 +66,27 @@ def utcnow() -> dt.datetime:
 def new_id() -> str:
     """A new random object id (UUID4 string)."""
     return str(uuid.uuid4())
+
+
+class TrialStatus(StrEnum):
+    """Where a trial is, or how it ended: the one spelling of each, stored as it is here
+    (``trials.status``).
+
+    A ``StrEnum``: a member *is* its string (``TrialStatus.RUNNING == "running"``), so the
+    database, the audit rows, the session events and the JSON hold the plain words.
+    """
+
+    STARTING = "starting"
+    RUNNING = "running"
+    COMPLETED = "completed"
+    ABORTED = "aborted"
+    TRIPPED = "tripped"
+    FAILED = "failed"
+    INTERRUPTED = "interrupted"  # the server stopped while it ran; closed at the next start
+
+
+#: A trial still under way (or left so by a server that died): not ended yet.
+UNFINISHED: tuple[TrialStatus, ...] = (TrialStatus.STARTING, TrialStatus.RUNNING)
 
 
 class UTCDateTime(TypeDecorator[dt.datetime]):
@@ -293,10 +317,11 @@ class Protocol(Base):
 class Trial(Base):
     """One run of a protocol version in a session, its outcome and its recording.
 
-    ``status``: starting, running, completed, aborted, tripped, failed or interrupted (the
-    server stopped while it ran; found and closed at the next start). ``recording_path`` is
-    relative to the data directory; ``lost_samples`` counts samples the controller played that
-    are not in the recording (0 in a normal run; None where it could not be determined).
+    ``status``: a :class:`TrialStatus` (starting, running, completed, aborted, tripped, failed
+    or interrupted: the server stopped while it ran; found and closed at the next start).
+    ``recording_path`` is relative to the data directory; ``lost_samples`` counts samples the
+    controller played that are not in the recording (0 in a normal run; None where it could not
+    be determined).
     """
 
     __tablename__ = "trials"

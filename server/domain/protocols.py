@@ -25,21 +25,18 @@ from controller.control.tick import Mode
 from controller.device import JOINT_NAMES, N_JOINTS, joint_index
 from controller.protocols.protocol import (
     POSITION_KINDS,
-    TORQUE_KINDS,
     Block,
     Problem,
     Protocol,
     protocol_mode,
     validate,
 )
-from server.schemas.protocol import BlockIn, ProtocolBody
+from server.schemas.protocol import BlockIn, ProtocolBody, ProtocolProblem
 
 __all__ = [
     "ArmFit",
     "Checked",
-    "WireProblem",
     "check",
-    "protocol_duration_s",
     "protocol_kind",
     "session_arm",
     "session_limits",
@@ -48,31 +45,9 @@ __all__ = [
     "translate",
 ]
 
-_TORQUE_ONLY = set(TORQUE_KINDS) - {"rest"}
 _POSITION_ONLY = set(POSITION_KINDS) - {"rest"}
 _ANGLE_KINDS = ("ramp_and_hold", "cycloid")
 _NUMBER_RAD = re.compile(r"(?<![A-Za-z_\d.])(-?\d+(?:\.\d+)?(?:e[-+]?\d+)?)")
-
-
-@dataclass(frozen=True)
-class WireProblem:
-    """A problem in wire terms: ``field`` is the dotted path in the request body."""
-
-    field: str
-    value: Any
-    allowed: str
-    message: str
-
-    def as_dict(self) -> dict[str, Any]:
-        value = self.value
-        if isinstance(value, float) and not math.isfinite(value):
-            value = str(value)
-        return {
-            "field": self.field,
-            "value": value,
-            "allowed": self.allowed,
-            "message": self.message,
-        }
 
 
 @dataclass(frozen=True)
@@ -80,7 +55,7 @@ class Checked:
     """A converted and validated protocol."""
 
     protocol: Protocol | None
-    problems: list[WireProblem]
+    problems: list[ProtocolProblem]
     kind: str | None  # torque | position
 
     @property
@@ -99,7 +74,7 @@ def _to_deg_text(text: str) -> str:
     return _NUMBER_RAD.sub(conv, text).replace("rad/s", "deg/s").replace("rad", "deg")
 
 
-def _block(i: int, b: BlockIn, problems: list[WireProblem]) -> Block:
+def _block(i: int, b: BlockIn, problems: list[ProtocolProblem]) -> Block:
     p = f"blocks.{i}"
     joints: list[int] = []
     for k, j in enumerate(b.joints):
@@ -107,49 +82,69 @@ def _block(i: int, b: BlockIn, problems: list[WireProblem]) -> Block:
             joints.append(joint_index(j) + 1)
         except ValueError:
             problems.append(
-                WireProblem(
-                    f"{p}.joints.{k}",
-                    j,
-                    "q1, q2, q3 or q4 (or 1-4)",
-                    f"joint {j!r} is unknown; allowed: q1, q2, q3, q4 (or 1-4)",
+                ProtocolProblem(
+                    field=f"{p}.joints.{k}",
+                    value=j,
+                    allowed="q1, q2, q3 or q4 (or 1-4)",
+                    message=f"joint {j!r} is unknown; allowed: q1, q2, q3, q4 (or 1-4)",
                 )
             )
     amplitude = 0.0
     if b.kind in _ANGLE_KINDS:
         if b.amplitude_nm is not None:
             problems.append(
-                WireProblem(
-                    f"{p}.amplitude_nm",
-                    b.amplitude_nm,
-                    "amplitude_deg for a position block",
-                    f"a {b.kind} block moves the arm: give amplitude_deg, not amplitude_nm",
+                ProtocolProblem(
+                    field=f"{p}.amplitude_nm",
+                    value=b.amplitude_nm,
+                    allowed="amplitude_deg for a position block",
+                    message=f"a {b.kind} block moves the arm: give amplitude_deg, not amplitude_nm",
                 )
             )
         if b.amplitude_deg is None:
             problems.append(
-                WireProblem(f"{p}.amplitude_deg", None, "a number of degrees", "missing")
+                ProtocolProblem(
+                    field=f"{p}.amplitude_deg",
+                    value=None,
+                    allowed="a number of degrees",
+                    message="missing",
+                )
             )
         else:
             amplitude = math.radians(b.amplitude_deg)
     elif b.kind in ("torque_prbs", "torque_multisine"):
         if b.amplitude_deg is not None:
             problems.append(
-                WireProblem(
-                    f"{p}.amplitude_deg",
-                    b.amplitude_deg,
-                    "amplitude_nm for a torque block",
-                    f"a {b.kind} block applies torque: give amplitude_nm, not amplitude_deg",
+                ProtocolProblem(
+                    field=f"{p}.amplitude_deg",
+                    value=b.amplitude_deg,
+                    allowed="amplitude_nm for a torque block",
+                    message=f"a {b.kind} block applies torque: give amplitude_nm, "
+                    "not amplitude_deg",
                 )
             )
         if b.amplitude_nm is None:
-            problems.append(WireProblem(f"{p}.amplitude_nm", None, "a torque in N m", "missing"))
+            problems.append(
+                ProtocolProblem(
+                    field=f"{p}.amplitude_nm",
+                    value=None,
+                    allowed="a torque in N m",
+                    message="missing",
+                )
+            )
         else:
             amplitude = float(b.amplitude_nm)
     velocity = 1.0
     if b.velocity_deg_s is not None:
         velocity = math.radians(b.velocity_deg_s)
     elif b.kind == "ramp_and_hold":
-        problems.append(WireProblem(f"{p}.velocity_deg_s", None, "a velocity in deg/s", "missing"))
+        problems.append(
+            ProtocolProblem(
+                field=f"{p}.velocity_deg_s",
+                value=None,
+                allowed="a velocity in deg/s",
+                message="missing",
+            )
+        )
     return Block(
         kind=b.kind,
         joints=tuple(joints),
@@ -173,9 +168,9 @@ def _block(i: int, b: BlockIn, problems: list[WireProblem]) -> Block:
     )
 
 
-def to_protocol(body: ProtocolBody) -> tuple[Protocol, list[WireProblem]]:
+def to_protocol(body: ProtocolBody) -> tuple[Protocol, list[ProtocolProblem]]:
     """The controller's protocol, and what could not be converted."""
-    problems: list[WireProblem] = []
+    problems: list[ProtocolProblem] = []
     blocks = tuple(_block(i, b, problems) for i, b in enumerate(body.blocks))
     pose = tuple(math.radians(x) for x in body.start_pose_deg)
     protocol = Protocol(
@@ -214,18 +209,22 @@ def _wire_path(path: str, body: ProtocolBody) -> tuple[str, Any, bool]:
     return path, None, False
 
 
-def _translate(problem: Problem, body: ProtocolBody) -> WireProblem:
+def _translate(problem: Problem, body: ProtocolBody) -> ProtocolProblem:
     field, typed, angle = _wire_path(problem.path, body)
     value = typed if typed is not None or field != problem.path else problem.value
     if angle:
         msg = problem.message
         if "rad" in msg:
             msg = f"{value!r} is not allowed; allowed {_to_deg_text(problem.allowed)}"
-        return WireProblem(field, value, _to_deg_text(problem.allowed), msg)
-    return WireProblem(field, value, problem.allowed, problem.message)
+        return ProtocolProblem(
+            field=field, value=value, allowed=_to_deg_text(problem.allowed), message=msg
+        )
+    return ProtocolProblem(
+        field=field, value=value, allowed=problem.allowed, message=problem.message
+    )
 
 
-def translate(problems: list[Problem], body: ProtocolBody) -> list[WireProblem]:
+def translate(problems: list[Problem], body: ProtocolBody) -> list[ProtocolProblem]:
     """Controller problems (SI paths and units) in wire terms."""
     return [_translate(p, body) for p in problems]
 
@@ -233,13 +232,6 @@ def translate(problems: list[Problem], body: ProtocolBody) -> list[WireProblem]:
 def protocol_kind(protocol: Protocol) -> str:
     """'torque' or 'position' (a protocol of rests only is a torque protocol)."""
     return "position" if protocol_mode(protocol) == Mode.POSITION else "torque"
-
-
-def protocol_duration_s(protocol: Protocol) -> float:
-    """Duration of the compiled program (validation has passed)."""
-    from controller.protocols.protocol import compile_protocol
-
-    return compile_protocol(protocol).duration_s
 
 
 def check(body: ProtocolBody, limits: SafetyLimits | None = None) -> Checked:

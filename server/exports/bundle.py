@@ -22,6 +22,7 @@ from controller.control.safety import SafetyState
 from server.core.errors import ConflictError
 from server.crud.sessions import get_session
 from server.db.models import (
+    UNFINISHED,
     AuditHead,
     Checklist,
     ChecklistStep,
@@ -93,7 +94,7 @@ def export_session_bundle(
                 select(Trial).where(Trial.session_id == session_id).order_by(Trial.run)
             ).scalars()
         )
-        running = [t.run for t in trials if t.status in ("starting", "running")]
+        running = [t.run for t in trials if t.status in UNFINISHED]
         if running:
             raise ConflictError(
                 f"trial run {running[0]} of session {session_id} is still running; export "

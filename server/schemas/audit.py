@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = ["AuditEntryPublic", "AuditPage", "AuditProblemPublic", "AuditVerifyPublic"]
 
@@ -36,6 +36,8 @@ class AuditProblemPublic(BaseModel):
     """A row that does not verify (kind changed, removed, inserted, renumbered, head), a cut
     tail or rewritten rows seen against an anchor (cut, rewritten), or an anchor line that does
     not verify (anchor)."""
+
+    model_config = ConfigDict(from_attributes=True)
 
     seq: int
     kind: str

@@ -92,6 +92,8 @@ class ChecklistsPublic(BaseModel):
 class TemplateStepPublic(BaseModel):
     """One step of a template."""
 
+    model_config = ConfigDict(from_attributes=True)
+
     key: str
     title: str
     safety: bool
@@ -99,6 +101,8 @@ class TemplateStepPublic(BaseModel):
 
 class TemplatePublic(BaseModel):
     """A checklist template."""
+
+    model_config = ConfigDict(from_attributes=True)
 
     kind: Literal["don", "doff"]
     version: str

@@ -9,6 +9,7 @@ problem at once with its field path, value and allowed range (422).
 from __future__ import annotations
 
 import datetime as dt
+import math
 import uuid
 from typing import Annotated, Any, Literal
 
@@ -153,6 +154,8 @@ class ProtocolBody(BaseModel):
 class ProtocolPublic(BaseModel):
     """One stored protocol version."""
 
+    model_config = ConfigDict(from_attributes=True)
+
     id: str
     name: str
     version: int
@@ -173,13 +176,34 @@ class ProtocolsPublic(BaseModel):
     count: int
 
 
+# The server's one type for a problem of a protocol, in the request's terms: ``field`` is the
+# dotted path in the body (``blocks.0.amplitude_deg``), ``value`` the value as typed, ``allowed``
+# what is allowed in the field's unit, ``message`` one line for the user.
+# :func:`server.domain.protocols.translate` makes it from the controller's
+# :class:`controller.protocols.protocol.Problem` (SI paths and units); a 422 lists it
+# (:class:`server.core.errors.ProblemsError`), a refused trial's event stores it (``as_dict``).
+# (The docstring is the OpenAPI description: it stays as it was.)
 class ProtocolProblem(BaseModel):
     """One problem: the field path, the given value, what is allowed."""
+
+    model_config = ConfigDict(frozen=True)
 
     field: str
     value: Any
     allowed: str
     message: str
+
+    def as_dict(self) -> dict[str, Any]:
+        """The problem as JSON (a non-finite value as its text: JSON has no inf or NaN)."""
+        value = self.value
+        if isinstance(value, float) and not math.isfinite(value):
+            value = str(value)
+        return {
+            "field": self.field,
+            "value": value,
+            "allowed": self.allowed,
+            "message": self.message,
+        }
 
 
 class ValidationPublic(BaseModel):

@@ -119,6 +119,8 @@ class EventCreate(BaseModel):
 class EventPublic(BaseModel):
     """Something that happened in a session."""
 
+    model_config = ConfigDict(from_attributes=True)
+
     id: str
     ts: dt.datetime
     kind: str

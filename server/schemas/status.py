@@ -27,6 +27,8 @@ __all__ = [
 class TimingPublic(BaseModel):
     """Tick timing over a span (lateness in microseconds; ``since`` says from when)."""
 
+    model_config = ConfigDict(from_attributes=True)
+
     samples: int
     missed: int | None
     missed_rate: float | None
@@ -42,6 +44,8 @@ class TimingPublic(BaseModel):
 
 class SupervisorPublic(BaseModel):
     """The controller child process as the supervisor sees it."""
+
+    model_config = ConfigDict(from_attributes=True)
 
     command: list[str]
     running: bool

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import datetime as dt
 import uuid
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
+from server.db.models import TrialStatus
 from server.schemas.common import Reason
 
 __all__ = [
-    "TRIAL_STATUSES",
     "DatabaseExportRequest",
     "ExportRequest",
     "TrialAbort",
@@ -21,18 +21,13 @@ __all__ = [
     "TrialsPublic",
 ]
 
-TrialStatus = Literal[
-    "starting", "running", "completed", "aborted", "tripped", "failed", "interrupted"
-]
-TRIAL_STATUSES: tuple[str, ...] = (
-    "starting",
-    "running",
-    "completed",
-    "aborted",
-    "tripped",
-    "failed",
-    "interrupted",
-)
+
+# On the wire: a string field with the words inline (a Literal of the members), as it always
+# was, rather than a reference to a separate enum schema.
+if TYPE_CHECKING:
+    _WireStatus = TrialStatus
+else:
+    _WireStatus = Literal[tuple(TrialStatus)]
 
 
 class TrialCreate(BaseModel):
@@ -83,7 +78,7 @@ class TrialProgress(BaseModel):
     """Where a trial is."""
 
     trial_id: str
-    status: TrialStatus
+    status: _WireStatus
     percent: float
     samples_played: int
     n_samples: int
@@ -102,7 +97,7 @@ class TrialPublic(BaseModel):
     protocol_name: str
     protocol_version: int
     run: int
-    status: TrialStatus
+    status: _WireStatus
     reason: str
     faults: list[str]
     trip: dict[str, Any] | None

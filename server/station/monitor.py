@@ -70,7 +70,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -339,7 +339,6 @@ class StationSnapshot:
     estop_latched_at: dt.datetime | None = None
     estop_acknowledged: bool = False
     error: str | None = None
-    updated_monotonic: float = field(default_factory=time.monotonic)
 
     @property
     def latched_fault(self) -> bool:

@@ -130,7 +130,6 @@ class ControllerSupervisor:
         self._poll_s = poll_period_s
         self._lock = threading.RLock()
         self._station = station
-        self.adopted = False
         self._proc: subprocess.Popen[bytes] | _Adopted | None = None
         self._log: IO[bytes] | None = None
         self._stopping = False
@@ -172,7 +171,6 @@ class ControllerSupervisor:
                 logger.error("%s", self._blocked)
                 return
             self._proc = _Adopted(holder)
-            self.adopted = True
             self._stopping = False
             self._started_at = dt.datetime.now(dt.UTC)
             self._last_state = None
@@ -184,7 +182,6 @@ class ControllerSupervisor:
             )
             self._emit("controller.adopted", {"pid": holder})
             return
-        self.adopted = False
         if self._log_path is not None and self._log is None:
             self._log_path.parent.mkdir(parents=True, exist_ok=True)
             self._log = open(self._log_path, "ab")  # noqa: SIM115 - kept open for the child

@@ -68,7 +68,17 @@ from server.core.errors import (
 )
 from server.crud.protocols import ProtocolInvalidError, get_protocol, lock
 from server.crud.sessions import add_event, get_session, readiness
-from server.db.models import ClinicalSession, Fit, Patient, Protocol, Trial, User, utcnow
+from server.db.models import (
+    UNFINISHED,
+    ClinicalSession,
+    Fit,
+    Patient,
+    Protocol,
+    Trial,
+    TrialStatus,
+    User,
+    utcnow,
+)
 from server.domain import audit
 from server.domain.protocols import check, session_limits, translate
 from server.schemas.protocol import ProtocolBody
@@ -92,7 +102,6 @@ __all__ = ["TrialManager", "recorded_progress", "recover", "trial_public"]
 
 logger = logging.getLogger(__name__)
 
-UNFINISHED = ("starting", "running")
 RECORDINGS_DIR = "recordings"
 PENDING_DIR = "pending-outcomes"
 #: How often, and for how long, an outcome that could not be stored is tried again (s).
@@ -458,7 +467,7 @@ class TrialManager:
                 session_id=session_id,
                 protocol_id=protocol_id,
                 run=run,
-                status="starting",
+                status=TrialStatus.STARTING,
                 reason="starting",
                 faults=[],
                 started_by=actor.id,
@@ -509,8 +518,8 @@ class TrialManager:
             protocol = s.get(Protocol, t.protocol_id)
             assert protocol is not None
             lock(protocol)
-            if t.status == "starting":  # the runner may have finished already (a short trial)
-                t.status = "running"
+            if t.status == TrialStatus.STARTING:  # the runner may have finished already
+                t.status = TrialStatus.RUNNING
                 t.reason = "running"
             t.program_id = runner.program_id
             t.started_tick = runner.started_tick
@@ -545,7 +554,7 @@ class TrialManager:
         while time.monotonic() < deadline:
             with svc.db.reader() as s:
                 t = s.get(Trial, trial_id)
-                if t is None or t.status != "starting":
+                if t is None or t.status != TrialStatus.STARTING:
                     break
             time.sleep(0.02)
         stored = False
@@ -655,14 +664,14 @@ class TrialManager:
         if a is not None and (t is None or t.status in UNFINISHED):
             p = a.runner.progress()
             result = a.runner.result
-            status, reason = "running", "running"
+            status, reason = TrialStatus.RUNNING, "running"
             cause = self._pending_cause.get(trial_id)
             if result is not None and not a.stored and cause:  # its outcome waits for space
                 status = result.status
                 reason = f"{result.reason} (not stored yet: {cause})"
             return TrialProgress(
                 trial_id=trial_id,
-                status=status,  # type: ignore[arg-type]
+                status=status,
                 percent=round(p["percent"], 2),
                 samples_played=p["samples_played"],
                 n_samples=p["n_samples"],
@@ -779,7 +788,7 @@ def _outcome(trial_id: str, result: TrialResult, program: CompiledProgram | None
     """What the end of a trial stores (JSON-able: it may wait in a pending-outcome file)."""
     rec = result.recording
     trip = None
-    if result.status == "tripped":
+    if result.status == TrialStatus.TRIPPED:
         ev = program.event_at(max(result.samples_played - 1, 0)) if program is not None else None
         trip = {
             "faults": list(result.faults),
@@ -875,7 +884,7 @@ def recorded_progress(t: Trial, safety_state: str | None) -> TrialProgress:
     unfinished = t.status in UNFINISHED
     return TrialProgress(
         trial_id=t.id,
-        status="running" if unfinished else t.status,  # type: ignore[arg-type]
+        status=TrialStatus.RUNNING if unfinished else TrialStatus(t.status),
         percent=round(100.0 * min(played, t.n_samples) / max(t.n_samples, 1), 2),
         samples_played=played,
         n_samples=t.n_samples,
@@ -982,7 +991,7 @@ def _recover(services: AppServices, client: LinkClient | None, data_dir: Path) -
             t.lost_samples = None if tail is None else gaps + tail
             t.samples_played = None if tail is None else min(recorded + gaps + tail, t.n_samples)
             t.recording_complete = False
-            t.status = "interrupted"
+            t.status = TrialStatus.INTERRUPTED
             lost = (
                 f"{t.lost_samples} samples ({t.lost_samples * DT_S:.3f} s) were lost"
                 if t.lost_samples is not None

@@ -42,6 +42,7 @@ from controller.control.safety import Fault, SafetyLimits, SafetyState
 from controller.device import DT_S
 from controller.protocols.protocol import CompiledProgram
 from controller.rt.link import Ack, LinkClient
+from server.db.models import TrialStatus
 from server.trials.disk import disk_full_text, is_disk_full
 from server.trials.recording import RecordingStats, TrialRecorder
 
@@ -84,7 +85,7 @@ def fault_names(bits: int) -> list[str]:
 class TrialResult:
     """How a trial ended."""
 
-    status: str  # completed | aborted | tripped | failed
+    status: TrialStatus  # completed | aborted | tripped | failed
     reason: str
     samples_played: int
     n_samples: int
@@ -294,28 +295,28 @@ class TrialRunner:
             else "the stop was not acknowledged: the program may still be playing (use the e-stop)"
         )
         if not self.client.controller_alive(timeout_s=0.5):
-            status, reason = "failed", "the controller stopped during the trial"
+            status, reason = TrialStatus.FAILED, "the controller stopped during the trial"
         elif state in (SafetyState.FAULT, SafetyState.ESTOP):
-            status = "tripped"
+            status = TrialStatus.TRIPPED
             reason = f"the safety layer tripped ({', '.join(faults) or state.name})"
         elif self._failure:
-            status, reason = "failed", f"{self._failure}; {after}"
+            status, reason = TrialStatus.FAILED, f"{self._failure}; {after}"
         elif played_on and gave_up:
-            status = "failed"
+            status = TrialStatus.FAILED
             reason = (
                 f"the controller's telemetry was silent for more than {FOLLOW_GRACE_S:g} s "
                 f"during the trial; {after}"
             )
         elif played_on:
-            status = "failed"
+            status = TrialStatus.FAILED
             reason = (
                 "the recording ended while the program was still playing "
                 f"({stats.error or 'no recorder error'}); {after}"
             )
         elif played >= n:
-            status, reason = "completed", "the program played to its end"
+            status, reason = TrialStatus.COMPLETED, "the program played to its end"
         else:
-            status = "aborted"
+            status = TrialStatus.ABORTED
             reason = self._stop_requested or "the program was stopped before its end"
         self.result = TrialResult(
             status, reason, played, n, faults, stats, self.started_tick, got[0] if got else 0
@@ -358,7 +359,7 @@ class TrialRunner:
             "time_left_s": max(n - idx, 0) * DT_S,
             "current_block": ev.label if ev else None,
             "state": SafetyState(int(last[self._i_state])).name if got else "UNKNOWN",
-            "status": self.result.status if self.result else "running",
+            "status": self.result.status if self.result else TrialStatus.RUNNING,
         }
 
     def station_state(self) -> SafetyState | None:

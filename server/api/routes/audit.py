@@ -106,9 +106,7 @@ def verify_audit(session: SessionDep, services: ServicesDep, _: ClinicianUser) -
         rows=report.rows,
         head_seq=report.head_seq,
         head_hash=report.head_hash,
-        problems=[
-            AuditProblemPublic(seq=p.seq, kind=p.kind, message=p.message) for p in report.problems
-        ],
+        problems=[AuditProblemPublic.model_validate(p) for p in report.problems],
         anchors=report.anchors,
         warnings=report.warnings,
     )

@@ -20,7 +20,6 @@ from server.schemas.checklist import (
     StepConfirm,
     StepSkip,
     TemplatePublic,
-    TemplateStepPublic,
 )
 
 __all__ = ["router"]
@@ -35,14 +34,7 @@ StepKey = Annotated[str, Path(pattern=r"^[a-z_]{1,40}$", description="the step's
     summary="The don and doff templates",
 )
 async def templates(_: ViewerUser) -> list[TemplatePublic]:
-    return [
-        TemplatePublic(
-            kind=t.kind,  # type: ignore[arg-type]
-            version=t.version,
-            steps=[TemplateStepPublic(key=s.key, title=s.title, safety=s.safety) for s in t.steps],
-        )
-        for t in TEMPLATES.values()
-    ]
+    return [TemplatePublic.model_validate(t) for t in TEMPLATES.values()]
 
 
 @router.get(

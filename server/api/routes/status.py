@@ -61,7 +61,7 @@ def _answer(outcome: CommandOutcome) -> CommandResult:
 
 
 def _timing(t: Any) -> TimingPublic | None:
-    return None if t is None else TimingPublic(**t.__dict__)
+    return None if t is None else TimingPublic.model_validate(t)
 
 
 def disk_status(services: AppServices) -> DiskPublic:
@@ -110,9 +110,7 @@ def controller_status(services: AppServices) -> ControllerStatus:
         estop_acknowledged=snap.estop_acknowledged,
         last_10s=_timing(snap.last_10s),
         since_start=_timing(snap.since_start),
-        supervisor=None
-        if sup is None
-        else SupervisorPublic(**{**sup.__dict__, "command": list(sup.command)}),
+        supervisor=None if sup is None else SupervisorPublic.model_validate(sup),
         error=snap.error,
     )
 
