@@ -22,6 +22,7 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from server.app import create_app
+from server.db.models import TrialStatus
 from tests.server.conftest import make_settings
 
 JSON = "application/json"
@@ -280,3 +281,17 @@ def test_a_form_example_is_validated_as_the_text_a_form_carries() -> None:
     # A strict int field cannot take the text "3" that the form sends.
     assert len(problems) == 1 and problems[0].startswith(f"POST /login ({URLENCODED}): example 0")
     assert "attempt" in problems[0]
+
+
+def test_the_trial_status_fields_list_the_words_of_trial_status_inline(app: FastAPI) -> None:
+    # TrialStatus (server/db/models.py) is the one spelling of a trial's status; on the wire the
+    # words stay an inline enum of a string field, as before it existed.
+    schemas = app.openapi()["components"]["schemas"]
+    words = [s.value for s in TrialStatus]
+    ended = ["completed", "aborted", "tripped", "failed", "interrupted"]
+    assert words == ["starting", "running", *ended]
+    for model in ("TrialPublic", "TrialProgress"):
+        status = schemas[model]["properties"]["status"]
+        assert status == {"enum": words, "title": "Status", "type": "string"}, model
+    assert "TrialStatus" not in schemas
+    assert TrialStatus.RUNNING == "running" and f"trial.{TrialStatus.TRIPPED}" == "trial.tripped"
