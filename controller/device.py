@@ -104,5 +104,6 @@ def joint_index(joint: int | str) -> int:
         raise ValueError(f"joint {joint!r} is unknown; allowed: 1-4 or q1-q4")
     return joint - 1
 
+
 #: Table IV: ramp periods (s) of the tracking test's cycloids, per joint, slow and fast profile.
 TRACKING_PERIODS_S = {"slow": (1.0, 1.0, 1.0, 1.0), "fast": (0.75, 0.5, 0.4, 0.25)}

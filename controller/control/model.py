@@ -449,9 +449,7 @@ class ExoModel:
             result: np.ndarray = pin.computeGeneralizedGravity(self.model, self.data, q)
             return result
         except (TypeError, ValueError):  # wrong type or size: convert, or say what is wrong
-            result = pin.computeGeneralizedGravity(
-                self.model, self.data, _as_joint_vector(q, "q")
-            )
+            result = pin.computeGeneralizedGravity(self.model, self.data, _as_joint_vector(q, "q"))
             return result
 
     def forward_dynamics(self, q: ArrayLike, v: ArrayLike, tau: ArrayLike) -> np.ndarray:

@@ -56,6 +56,7 @@ class DiscreteStateSpace:
     @classmethod
     def of(cls, sys: Any, name: str = "system") -> DiscreteStateSpace:
         """Copy ``A, B, C, D, dt`` of any state-space object (or mapping), checking the shapes."""
+
         def get(key: str) -> Any:
             return sys[key] if isinstance(sys, dict) else getattr(sys, key)
 

@@ -264,8 +264,10 @@ async def authenticate_before_body(request: Request, role: Role | None, *, now: 
     services, token, via, key = _presented(request, await _bearer(request))
     found = services.auth_cache.get(key)
     if found is None:
-        found = _look_up(services, token, key) if now else await run_in_threadpool(
-            _look_up, services, token, key
+        found = (
+            _look_up(services, token, key)
+            if now
+            else await run_in_threadpool(_look_up, services, token, key)
         )
     principal, _ = _admit(request, services, found, via, check_origin=not now)
     if role is not None and Role.parse(principal.user.role) < role:

@@ -301,9 +301,12 @@ def test_abort_stops_the_trial_and_keeps_its_reason(live: Api) -> None:
         f"/api/v1/trials/{tid}/abort", json={"reason": "old"}, headers=live.as_role("operator")
     )
     assert r.status_code == 409 and nid in r.json()["detail"], r.text
-    assert live.client.get(
-        f"/api/v1/trials/{nid}/progress", headers=live.as_role("viewer")
-    ).json()["status"] == "running"
+    assert (
+        live.client.get(f"/api/v1/trials/{nid}/progress", headers=live.as_role("viewer")).json()[
+            "status"
+        ]
+        == "running"
+    )
     r = live.client.post(
         f"/api/v1/trials/{nid}/abort", json={"reason": "done"}, headers=live.as_role("operator")
     )

@@ -1,2 +1,1 @@
-"""The API's routers, one module per resource (mounted under /api/v1 by server.api.main).
-"""
+"""The API's routers, one module per resource (mounted under /api/v1 by server.api.main)."""

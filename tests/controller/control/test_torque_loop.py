@@ -147,9 +147,7 @@ def test_build_refuses_a_continuous_or_proper_plant() -> None:
     with pytest.raises(ValueError, match="discrete"):
         build_design(control.ss(control.tf([1.0], [1.0, 1.0])), delay_ticks=0)
     with pytest.raises(ValueError, match="strictly proper"):
-        build_design(
-            control.ss(control.tf([1.0, 0.5], [1.0, -0.5], DT_S)), delay_ticks=0
-        )
+        build_design(control.ss(control.tf([1.0, 0.5], [1.0, -0.5], DT_S)), delay_ticks=0)
     with pytest.raises(ValueError, match="delay_ticks"):
         build_design(_toy_plant(), delay_ticks=-1)
 
