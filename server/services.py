@@ -71,7 +71,8 @@ from server.station.monitor import (
 )
 from server.station.supervisor import ControllerSupervisor, RestartRefusedError
 from server.trials.dryruns import DryRunCache, DryRunner, dry_run_for
-from server.trials.manager import TrialManager, recover
+from server.trials.manager import TrialManager
+from server.trials.recovery import recover
 
 __all__ = [
     "ESTOP_AUDIT_WAIT_S",
@@ -616,7 +617,7 @@ def _take_server_lock(data_dir: Path) -> int:
 
 
 def _recover_trials(services: AppServices) -> None:
-    """Close the trials a server that died left running (see :func:`server.trials.manager.recover`).
+    """Close the trials a server that died left running (:func:`server.trials.recovery.recover`).
 
     If the controller outlived that server, its ring still holds what was played after the
     recording stops, which tells how many samples were lost."""

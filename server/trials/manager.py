@@ -30,11 +30,8 @@ next start (which is refused, 507, while it fails) and at shutdown; meanwhile pr
 abort answer with the outcome the runner decided. Abort stops whatever the station still
 plays, also after the trial's runner has ended.
 
-:func:`recover` runs when the server starts: trials still ``starting``/``running`` belong to a
-server that died, or whose outcome could not be stored (a pending-outcome file: the trial is
-closed with that outcome). Their recordings are read (a truncated stream is readable up to its last
-complete batch), counted and checksummed, and the trials are closed as ``interrupted`` with
-what was lost; the session's events say so.
+:mod:`server.trials.recovery` closes, when the server starts, the trials a dead server left
+unfinished; :mod:`server.trials.outcome` is what both store when a trial ends.
 """
 
 from __future__ import annotations
@@ -92,18 +89,23 @@ from server.trials.disk import (
     recording_bytes_needed,
 )
 from server.trials.dryruns import dry_run_for, trip_text
-from server.trials.recording import read_recording, sha256_file
+from server.trials.outcome import (
+    PENDING_DIR,
+    _outcome,
+    _pending_path,
+    _snapshot,
+    _store_outcome,
+)
 from server.trials.runner import TrialResult, TrialRunner, TrialStartError
 
 if TYPE_CHECKING:  # the services hold the trial manager: a real import would climb a layer
     from server.services import AppServices
 
-__all__ = ["TrialManager", "recorded_progress", "recover", "trial_public"]
+__all__ = ["PENDING_DIR", "TrialManager", "recorded_progress", "trial_public"]
 
 logger = logging.getLogger(__name__)
 
 RECORDINGS_DIR = "recordings"
-PENDING_DIR = "pending-outcomes"
 #: How often, and for how long, an outcome that could not be stored is tried again (s).
 OUTCOME_RETRY_PERIOD_S = 0.5
 OUTCOME_RETRY_S = 3600.0
@@ -141,22 +143,6 @@ def trial_public(t: Trial, protocol: Protocol) -> TrialPublic:
     )
 
 
-def _snapshot(t: Trial) -> dict[str, Any]:
-    return {
-        "id": t.id,
-        "session_id": t.session_id,
-        "protocol_id": t.protocol_id,
-        "run": t.run,
-        "status": t.status,
-        "reason": t.reason,
-        "faults": t.faults,
-        "samples_played": t.samples_played,
-        "samples_recorded": t.samples_recorded,
-        "lost_samples": t.lost_samples,
-        "recording_sha256": t.recording_sha256,
-    }
-
-
 @dataclass
 class _Active:
     trial_id: str
@@ -165,10 +151,6 @@ class _Active:
     client: LinkClient
     program: CompiledProgram
     stored: bool = False  # the outcome is in the database
-
-
-def _pending_path(data_dir: Path, trial_id: str) -> Path:
-    return data_dir / PENDING_DIR / f"{trial_id}.json"
 
 
 class TrialManager:
@@ -784,100 +766,6 @@ class TrialManager:
             self._flush_pending()
 
 
-def _outcome(trial_id: str, result: TrialResult, program: CompiledProgram | None) -> dict[str, Any]:
-    """What the end of a trial stores (JSON-able: it may wait in a pending-outcome file)."""
-    rec = result.recording
-    trip = None
-    if result.status == TrialStatus.TRIPPED:
-        ev = program.event_at(max(result.samples_played - 1, 0)) if program is not None else None
-        trip = {
-            "faults": list(result.faults),
-            "tick": result.ended_tick,
-            "time_s": result.samples_played * DT_S,
-            "block": ev.label if ev else None,
-            "description": result.reason,
-        }
-    return {
-        "trial_id": trial_id,
-        "status": result.status,
-        "reason": result.reason,
-        "faults": list(result.faults),
-        "samples_played": result.samples_played,
-        "ended_tick": result.ended_tick,
-        "ended_at": utcnow().isoformat(),
-        "trip": trip,
-        "recording": None
-        if rec is None
-        else {"samples": rec.samples, "lost": rec.lost, "complete": bool(rec.complete)},
-    }
-
-
-def _apply_outcome(t: Trial, outcome: dict[str, Any], data_dir: Path) -> None:
-    import datetime as dt
-
-    t.status = outcome["status"]
-    t.reason = outcome["reason"]
-    t.faults = list(outcome["faults"])
-    t.samples_played = outcome["samples_played"]
-    t.ended_tick = outcome["ended_tick"]
-    t.ended_at = dt.datetime.fromisoformat(outcome["ended_at"])
-    if outcome["trip"] is not None:
-        t.trip = outcome["trip"]
-    rec = outcome["recording"]
-    if rec is not None:
-        t.samples_recorded = rec["samples"]
-        t.lost_samples = rec["lost"]
-        t.recording_complete = rec["complete"]
-    file = data_dir / t.recording_path
-    if t.recording_path and file.exists():
-        t.recording_sha256 = sha256_file(file)
-        t.recording_bytes = file.stat().st_size
-
-
-def _store_outcome(services: AppServices, data_dir: Path, outcome: dict[str, Any]) -> None:
-    """Write a trial's outcome, its audit row and session event (one transaction)."""
-    with services.db.writer() as s:
-        t = s.get(Trial, outcome["trial_id"])
-        if t is None or t.status not in UNFINISHED:
-            return  # deleted, or closed already
-        before = _snapshot(t)
-        _apply_outcome(t, outcome, data_dir)
-        _record_end(s, services.audit_key, t, before, faults=list(outcome["faults"]))
-        s.commit()
-
-
-def _record_end(
-    s: Session, key: bytes, t: Trial, before: dict[str, Any], *, faults: list[str]
-) -> None:
-    """Audit the end of a trial (``trial.<status>``) and note it in its session."""
-    audit.append(
-        session=s,
-        key=key,
-        user=None,
-        action=f"trial.{t.status}",
-        target_type="trial",
-        target_id=t.id,
-        before=before,
-        after=_snapshot(t),
-        reason=t.reason,
-    )
-    clinical = s.get(ClinicalSession, t.session_id)
-    if clinical is not None:
-        add_event(
-            session=s,
-            clinical=clinical,
-            kind=f"trial_{t.status}",
-            user=None,
-            detail={
-                "trial_id": t.id,
-                "run": t.run,
-                "reason": t.reason,
-                "faults": faults,
-                "lost_samples": t.lost_samples,
-            },
-        )
-
-
 def recorded_progress(t: Trial, safety_state: str | None) -> TrialProgress:
     """A trial's progress from its record (it is not running in this process)."""
     played = t.samples_played or 0
@@ -893,114 +781,3 @@ def recorded_progress(t: Trial, safety_state: str | None) -> TrialProgress:
         safety_state=safety_state or "UNKNOWN",
         reason=t.reason,
     )
-
-
-def _lost_from_ring(client: LinkClient | None, trial: Trial, after_tick: int) -> int | None:
-    """Samples of the trial's program the controller still holds in its ring after
-    ``after_tick`` while RUNNING: played, but not in the recording (None: cannot tell).
-
-    The ring must be the one of the controller that played the trial (same pid): a
-    controller started since counts its ticks and programs anew."""
-    if client is None or trial.program_id is None or trial.controller_pid is None:
-        return None
-    if client.info.controller_pid != trial.controller_pid:
-        return None
-    names = client.channel_names
-    ticks, rows, _ = client.read_since(after_tick)
-    if ticks.size == 0:
-        return 0
-    if int(ticks[0]) > after_tick + 1:  # the ring no longer reaches back to the recording's end
-        return None
-    i_pid, i_state = names.index("program_id"), names.index("safety_state")
-    played = (rows[:, i_pid] == trial.program_id) & (rows[:, i_state] == int(SafetyState.RUNNING))
-    return int(np.count_nonzero(played))
-
-
-def recover(services: AppServices, *, client: LinkClient | None = None) -> list[str]:
-    """Close the trials a dead server left unfinished; return their ids (see module doc).
-
-    A trial with a pending-outcome file (its server could not store the outcome for want of
-    space) is closed with that outcome. On a full data disk the outcome reserve is given up
-    for the commit."""
-    data_dir = Path(services.settings.data_dir)
-    try:
-        closed = _recover(services, client, data_dir)
-    except OperationalError as exc:
-        if not (is_disk_full(exc) and OutcomeReserve(data_dir).release()):
-            raise
-        closed = _recover(services, client, data_dir)
-    for f in (data_dir / PENDING_DIR).glob("*.json"):
-        with services.db.reader() as s:
-            t = s.get(Trial, f.stem)
-            if t is None or t.status not in UNFINISHED:
-                f.unlink(missing_ok=True)
-    return closed
-
-
-def _read_pending(data_dir: Path, trial_id: str) -> dict[str, Any] | None:
-    try:
-        got = json.loads(_pending_path(data_dir, trial_id).read_text())
-    except (OSError, ValueError):
-        return None
-    return got if isinstance(got, dict) and got.get("trial_id") == trial_id else None
-
-
-def _recover(services: AppServices, client: LinkClient | None, data_dir: Path) -> list[str]:
-    closed: list[str] = []
-    with services.db.writer() as s:
-        rows = list(
-            s.execute(
-                select(Trial)
-                .join(ClinicalSession, ClinicalSession.id == Trial.session_id)
-                .where(
-                    Trial.status.in_(UNFINISHED),
-                    ClinicalSession.station == services.settings.station,
-                )
-            ).scalars()
-        )
-        for t in rows:
-            before = _snapshot(t)
-            outcome = _read_pending(data_dir, t.id)
-            if outcome is not None:  # decided by its server, not stored for want of space
-                _apply_outcome(t, outcome, data_dir)
-                t.reason += " (stored when the server started again)"
-                _record_end(s, services.audit_key, t, before, faults=list(outcome["faults"]))
-                closed.append(t.id)
-                continue
-            file = data_dir / t.recording_path if t.recording_path else None
-            recorded = 0
-            gaps = 0
-            last_tick = t.started_tick or 0
-            detail = "no recording was written"
-            if file is not None and file.exists():
-                try:
-                    rec = read_recording(file)
-                    recorded = rec.n_samples
-                    gaps = rec.gaps()
-                    if rec.n_samples:
-                        last_tick = int(rec.ticks[-1])
-                    detail = f"the recording holds {recorded} samples" + (
-                        " (its last batch was cut off)" if rec.truncated else ""
-                    )
-                except Exception as exc:  # unreadable: say so, keep the file
-                    detail = f"the recording cannot be read: {exc}"
-                t.recording_sha256 = sha256_file(file)
-                t.recording_bytes = file.stat().st_size
-            tail = _lost_from_ring(client, t, last_tick)
-            t.samples_recorded = recorded
-            t.lost_samples = None if tail is None else gaps + tail
-            t.samples_played = None if tail is None else min(recorded + gaps + tail, t.n_samples)
-            t.recording_complete = False
-            t.status = TrialStatus.INTERRUPTED
-            lost = (
-                f"{t.lost_samples} samples ({t.lost_samples * DT_S:.3f} s) were lost"
-                if t.lost_samples is not None
-                else "how many samples were lost after it is unknown (the controller's ring "
-                "no longer holds them)"
-            )
-            t.reason = f"the server stopped during the trial; {detail}; {lost}"
-            t.ended_at = utcnow()
-            _record_end(s, services.audit_key, t, before, faults=[])
-            closed.append(t.id)
-        s.commit()
-    return closed

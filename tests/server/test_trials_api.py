@@ -25,8 +25,8 @@ from server.core.config import Settings
 from server.db.models import Trial
 from server.domain.checklists import DON_TEMPLATE
 from server.services import default_controller_command
-from server.trials.manager import recover
 from server.trials.recording import TrialRecorder, read_recording, sha256_file
+from server.trials.recovery import recover
 from server.trials.runner import FOLLOW_GRACE_S
 from tests.server.conftest import FIT, Api
 from tests.server.test_protocols_api import PRBS

@@ -36,8 +36,9 @@ from server.core.config import Settings
 from server.db.models import AuditEntry, Patient, Trial
 from server.domain import audit
 from server.trials.disk import LOW_WATER_BYTES, OutcomeReserve, recording_bytes_needed
-from server.trials.manager import PENDING_DIR, recover
+from server.trials.outcome import PENDING_DIR
 from server.trials.recording import read_recording
+from server.trials.recovery import recover
 from server.trials.runner import TrialRunner
 from tests.server.conftest import PATIENT, Api, make_settings
 from tests.server.faults import fill, stopped_after, tmpfs
