@@ -229,14 +229,19 @@ _TARGET_LATENESS_P99_US = 250.0
 _TARGET_COMPUTE_P50_US = 150.0
 
 
-def _add_controller_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", choices=["sim", "daq"], default="sim")
-    p.add_argument("--station", default="default", help="station name (default: default)")
-    p.add_argument("--config", metavar="FILE", help="the station's DAQ config (--backend daq)")
+def _add_pacing_arguments(p: argparse.ArgumentParser) -> None:
+    """The loop's pacing and real-time options, shared by ``controller`` and ``doctor``."""
     p.add_argument("--pacing", choices=_PACINGS, default=None, help="software pacing method")
     p.add_argument("--spin-us", type=float, default=None, help="spin before each deadline, us")
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: the last)")
     p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO etc.")
+
+
+def _add_controller_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=["sim", "daq"], default="sim")
+    p.add_argument("--station", default="default", help="station name (default: default)")
+    p.add_argument("--config", metavar="FILE", help="the station's DAQ config (--backend daq)")
+    _add_pacing_arguments(p)
     p.add_argument(
         "--sim-overrun-streak",
         type=int,
@@ -257,10 +262,7 @@ def _add_controller_arguments(p: argparse.ArgumentParser) -> None:
 
 def _add_doctor_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=10.0, help="how long to run (default 10)")
-    p.add_argument("--pacing", choices=_PACINGS, default=None, help="software pacing method")
-    p.add_argument("--spin-us", type=float, default=None, help="spin before each deadline, us")
-    p.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: the last)")
-    p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO etc.")
+    _add_pacing_arguments(p)
     p.add_argument(
         "--sim-overrun-streak",
         type=int,
