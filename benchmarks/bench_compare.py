@@ -14,7 +14,9 @@ head, base, base, ... (ABBA, so that a drift of the machine's noise falls on bot
 Each revision runs from its own tree (a detached ``git worktree`` for the base) with the same
 interpreter and installed packages (``PYTHONPATH`` points at the tree). Printed: the median of
 each figure per revision and the ratio head/base, with the target "no worse": a ratio at most
-``--tolerance`` (default 1.15, the run-to-run noise of this shared VM for these figures).
+``--tolerance`` (default 1.15, the run-to-run noise of this shared VM for these figures); for
+the doctor's count of missed deadlines, no more than the base's plus three Poisson standard
+deviations (they come in bursts when the VM stalls).
 
     .venv/bin/python benchmarks/bench_compare.py [--base REV] [--rounds 2]
 """
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import statistics
@@ -120,7 +123,11 @@ def main(argv: list[str] | None = None) -> int:
         b = statistics.median(r[key] for r in runs["base"])
         h = statistics.median(r[key] for r in runs["head"])
         if key == "doctor missed":
-            met = h <= max(b, 0.001 * args.doctor_seconds * 1000)  # the doctor's own 0.1 %
+            # A count of rare events that come in bursts (the VM's stalls): no worse means no
+            # more than the base's count plus three of its Poisson standard deviations, or the
+            # doctor's own 0.1 % of the ticks, whichever is larger.
+            allowed = max(b + 3.0 * math.sqrt(b), 0.001 * args.doctor_seconds * 1000)
+            met = h <= allowed
             ratio = None
         else:
             ratio = h / b if b > 0 else None
