@@ -56,6 +56,7 @@ from server.db.models import (
     ClinicalSession,
     Patient,
     SessionEvent,
+    SessionStatus,
     User,
     utcnow,
 )
@@ -582,7 +583,7 @@ def _record_controller_event(services: AppServices, action: str, detail: dict[st
         open_sessions = session.execute(
             select(ClinicalSession.id).where(
                 ClinicalSession.station == services.settings.station,
-                ClinicalSession.status == "open",
+                ClinicalSession.status == SessionStatus.OPEN,
             )
         ).scalars()
         for sid in open_sessions:

@@ -8,7 +8,7 @@ from sqlalchemy.orm import Session
 from server.core.errors import ConflictError, NotFoundError
 from server.core.roles import Role
 from server.crud.sessions import add_event, require_open
-from server.db.models import Checklist, ChecklistStep, ClinicalSession, User, utcnow
+from server.db.models import Checklist, ChecklistStep, ClinicalSession, StepStatus, User, utcnow
 from server.domain import audit
 from server.domain.checklists import PAPER_DON_TIME_S, TEMPLATES
 from server.schemas.checklist import ChecklistPublic, StepPublic
@@ -59,7 +59,7 @@ def checklist_public(*, session: Session, checklist: Checklist) -> ChecklistPubl
                 elapsed_s=elapsed,
             )
         )
-    pending = [s for s in steps if s.status == "pending"]
+    pending = [s for s in steps if s.status == StepStatus.PENDING]
     done = checklist.completed_at
     return ChecklistPublic(
         id=checklist.id,
@@ -148,7 +148,7 @@ def _next_step(session: Session, checklist: Checklist, key_: str) -> ChecklistSt
     steps = _steps(session, checklist)
     if not any(s.key == key_ for s in steps):
         raise NotFoundError(f"step {key_!r} is not in this {checklist.kind} checklist")
-    pending = [s for s in steps if s.status == "pending"]
+    pending = [s for s in steps if s.status == StepStatus.PENDING]
     if not pending:
         raise ConflictError(f"the {checklist.kind} checklist is already complete")
     if pending[0].key != key_:
@@ -162,7 +162,7 @@ def _finish_if_done(
     session: Session, key: bytes, actor: User, clinical: ClinicalSession, cl: Checklist
 ) -> None:
     steps = _steps(session, cl)
-    if any(s.status == "pending" for s in steps):
+    if any(s.status == StepStatus.PENDING for s in steps):
         return
     cl.completed_at = max((s.done_at for s in steps if s.done_at is not None), default=utcnow())
     session.flush()
@@ -198,7 +198,8 @@ def confirm_step(
     """Confirm the next step (by ``actor``, now)."""
     require_open(clinical)
     step = _next_step(session, checklist, step_key)
-    step.status, step.done_at, step.done_by, step.note = "confirmed", utcnow(), actor.id, note
+    step.status, step.done_at = StepStatus.CONFIRMED, utcnow()
+    step.done_by, step.note = actor.id, note
     session.flush()
     audit.append(
         session=session,
@@ -207,8 +208,8 @@ def confirm_step(
         action="checklist.step",
         target_type="checklist",
         target_id=checklist.id,
-        before={"step": step.key, "status": "pending"},
-        after={"step": step.key, "status": "confirmed", "note": note},
+        before={"step": step.key, "status": StepStatus.PENDING},
+        after={"step": step.key, "status": StepStatus.CONFIRMED, "note": note},
     )
     _finish_if_done(session, key, actor, clinical, checklist)
     return step
@@ -230,7 +231,7 @@ def skip_step(
     require_open(clinical)
     step = _next_step(session, checklist, step_key)
     step.status, step.done_at, step.done_by, step.skip_reason = (
-        "skipped",
+        StepStatus.SKIPPED,
         utcnow(),
         actor.id,
         reason,
@@ -250,8 +251,8 @@ def skip_step(
         action="checklist.override",
         target_type="checklist",
         target_id=checklist.id,
-        before={"step": step.key, "status": "pending"},
-        after={"step": step.key, "status": "skipped"},
+        before={"step": step.key, "status": StepStatus.PENDING},
+        after={"step": step.key, "status": StepStatus.SKIPPED},
         reason=reason,
     )
     _finish_if_done(session, key, actor, clinical, checklist)

@@ -25,6 +25,7 @@ from server.db.models import (
     Fit,
     Patient,
     SessionEvent,
+    SessionStatus,
     Trial,
     User,
     utcnow,
@@ -85,7 +86,7 @@ def get_session(*, session: Session, session_id: str) -> ClinicalSession:
 
 def require_open(s: ClinicalSession) -> ClinicalSession:
     """``s`` if it is open; :class:`ConflictError` if it is closed."""
-    if s.status != "open":
+    if s.status != SessionStatus.OPEN:
         raise ConflictError(f"session {s.id} is closed; no more changes")
     return s
 
@@ -169,7 +170,11 @@ def create_session(
             ("body", "patient_id"), f"patient_id {patient_id} is not a known patient"
         )
     s = ClinicalSession(
-        patient_id=patient_id, operator_id=actor.id, station=station, status="open", notes=notes
+        patient_id=patient_id,
+        operator_id=actor.id,
+        station=station,
+        status=SessionStatus.OPEN,
+        notes=notes,
     )
     session.add(s)
     session.flush()
@@ -244,7 +249,7 @@ def close_session(
         )
     before = _snapshot(clinical)
     now = utcnow()
-    clinical.status, clinical.closed_at, clinical.updated_at = "closed", now, now
+    clinical.status, clinical.closed_at, clinical.updated_at = SessionStatus.CLOSED, now, now
     session.flush()
     add_event(
         session=session,
@@ -375,7 +380,7 @@ def _readiness(
         and (doff is None or doff.started_at < don.completed_at)
     )
     blocking = []
-    if status != "open":
+    if status != SessionStatus.OPEN:
         blocking.append("session closed")
     if not fit:
         blocking.append("no fit recorded")
@@ -429,7 +434,11 @@ def session_publics(
     for c in rows:
         code, name, has_fit = facts[c.id]
         ready = _readiness(c.status, has_fit, by_session.get(c.id, []), controller)
-        state = "closed" if c.status != "open" else ("ready" if ready.ready else ready.blocking[0])
+        state = (
+            "closed"
+            if c.status != SessionStatus.OPEN
+            else ("ready" if ready.ready else ready.blocking[0])
+        )
         out.append(
             SessionPublic(
                 id=c.id,
@@ -438,7 +447,7 @@ def session_publics(
                 operator_id=c.operator_id,
                 operator_username=name,
                 station=c.station,
-                status="open" if c.status == "open" else "closed",
+                status=SessionStatus(c.status),
                 state=state,
                 readiness=ready,
                 notes=c.notes,

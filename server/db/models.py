@@ -49,6 +49,8 @@ __all__ = [
     "Patient",
     "Protocol",
     "SessionEvent",
+    "SessionStatus",
+    "StepStatus",
     "Trial",
     "TrialStatus",
     "UTCDateTime",
@@ -83,6 +85,21 @@ class TrialStatus(StrEnum):
     TRIPPED = "tripped"
     FAILED = "failed"
     INTERRUPTED = "interrupted"  # the server stopped while it ran; closed at the next start
+
+
+class SessionStatus(StrEnum):
+    """Whether a clinical session is open (trials may run) or closed (``sessions.status``)."""
+
+    OPEN = "open"
+    CLOSED = "closed"
+
+
+class StepStatus(StrEnum):
+    """Where a checklist step is (``checklist_steps.status``): still to do, or done one way."""
+
+    PENDING = "pending"
+    CONFIRMED = "confirmed"
+    SKIPPED = "skipped"
 
 
 #: A trial still under way (or left so by a server that died): not ended yet.
@@ -219,7 +236,7 @@ class ClinicalSession(Base):
     )
     operator_id: Mapped[str] = mapped_column(ForeignKey("users.id", ondelete="RESTRICT"))
     station: Mapped[str] = mapped_column(String(32))
-    status: Mapped[str] = mapped_column(String(8), default="open")
+    status: Mapped[str] = mapped_column(String(8), default=SessionStatus.OPEN)
     notes: Mapped[str] = mapped_column(Text, default="")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
@@ -270,7 +287,7 @@ class ChecklistStep(Base):
     position: Mapped[int] = mapped_column(Integer)
     key: Mapped[str] = mapped_column(String(40))
     title: Mapped[str] = mapped_column(String(200))
-    status: Mapped[str] = mapped_column(String(12), default="pending")
+    status: Mapped[str] = mapped_column(String(12), default=StepStatus.PENDING)
     done_at: Mapped[dt.datetime | None]
     done_by: Mapped[str | None] = mapped_column(ForeignKey("users.id", ondelete="RESTRICT"))
     note: Mapped[str | None] = mapped_column(Text)

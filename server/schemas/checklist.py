@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import BaseModel, ConfigDict
 
+from server.db.models import StepStatus
 from server.schemas.common import Reason, Text
+
+# On the wire: the words inline (a Literal of the members), as before, not a separate schema.
+if TYPE_CHECKING:
+    _WireStepStatus = StepStatus
+else:
+    _WireStepStatus = Literal[tuple(StepStatus)]
 
 __all__ = [
     "ChecklistCreate",
@@ -57,7 +64,7 @@ class StepPublic(BaseModel):
     key: str
     title: str
     safety: bool
-    status: Literal["pending", "confirmed", "skipped"]
+    status: _WireStepStatus
     done_at: dt.datetime | None
     done_by: str | None
     note: str | None

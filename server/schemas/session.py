@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import datetime as dt
 import uuid
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic.json_schema import SkipJsonSchema
 
+from server.db.models import SessionStatus
 from server.schemas.common import NoNullUpdate, Text
+
+# On the wire: the words inline (a Literal of the members), as before, not a separate schema.
+if TYPE_CHECKING:
+    _WireSessionStatus = SessionStatus
+else:
+    _WireSessionStatus = Literal[tuple(SessionStatus)]
 
 __all__ = [
     "EventCreate",
@@ -86,7 +93,7 @@ class SessionPublic(BaseModel):
     operator_id: str
     operator_username: str
     station: str
-    status: Literal["open", "closed"]
+    status: _WireSessionStatus
     state: str
     readiness: Readiness
     notes: str

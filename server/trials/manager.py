@@ -71,6 +71,7 @@ from server.db.models import (
     Fit,
     Patient,
     Protocol,
+    SessionStatus,
     Trial,
     TrialStatus,
     User,
@@ -280,7 +281,7 @@ class TrialManager:
         # 2. interlocks
         if self._active is not None and self._active.runner.result is None:
             refuse(f"trial {self._active.trial_id} is under way on this station")
-        if status != "open":
+        if status != SessionStatus.OPEN:
             refuse(f"session {session_id} is closed")
         if not ready.ready:
             refuse("the trial cannot start: " + "; ".join(ready.blocking))
