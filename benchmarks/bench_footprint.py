@@ -36,7 +36,6 @@ import collections
 import contextlib
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -48,6 +47,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from controller.rt.link import LinkClient, segment_path  # noqa: E402
+from tests.server.live import free_port  # noqa: E402
 
 TARGET_RSS_MB = {"sim": 300.0, "daq": 150.0}
 TARGET_START_S = 2.0
@@ -202,12 +202,6 @@ def run_controller(backend: str, seconds: float) -> dict[str, Any]:
     return out
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _status(url: str) -> int | None:
     import httpx
 
@@ -219,7 +213,7 @@ def _status(url: str) -> int | None:
 
 def run_serve(seconds: float) -> dict[str, Any]:
     """Start ``limpact serve``; measure liveness -> readiness and the processes' memory."""
-    port = _free_port()
+    port = free_port()
     station = f"bf-serve-{os.getpid()}"
     base = f"http://127.0.0.1:{port}/api/v1"
     out: dict[str, Any] = {"case": "serve"}

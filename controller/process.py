@@ -18,31 +18,41 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from controller.backend import Backend
 from controller.control.torque_loop import SmithPredictorDesign
-from controller.rt.runtime import ControllerProcess, RuntimeOptions
+from controller.rt.runtime import (
+    DEFAULT_FOREARM_M,
+    DEFAULT_UPPER_ARM_M,
+    ControllerProcess,
+    RuntimeOptions,
+)
+
+if TYPE_CHECKING:
+    from controller.hw.config import DaqConfig
 
 __all__ = ["backend_factory", "create_process", "torque_loop_design"]
 
 logger = logging.getLogger(__name__)
 
-#: Arm lengths of the simulated plant, m (the runtime's default fit).
-_UPPER_ARM_M = 0.30
-_FOREARM_M = 0.22
 
+def backend_factory(
+    options: RuntimeOptions, config: DaqConfig | None = None
+) -> Callable[[], Backend]:
+    """A function that builds the backend ``options.backend`` names (imported only then).
 
-def backend_factory(options: RuntimeOptions) -> Callable[[], Backend]:
-    """A function that builds the backend ``options.backend`` names (imported only then)."""
+    For ``daq``, ``config`` is the station file already read (else it is read here).
+    """
     if options.backend == "sim":
 
         def make_sim() -> Backend:
             from controller.control.model import ExoModel
             from controller.sim.simulator import SimBackend
 
-            plant = ExoModel(_UPPER_ARM_M, _FOREARM_M)
+            plant = ExoModel(DEFAULT_UPPER_ARM_M, DEFAULT_FOREARM_M)
             return SimBackend(plant, q0_rad=np.array(options.start_pose_rad))
 
         return make_sim
@@ -50,14 +60,20 @@ def backend_factory(options: RuntimeOptions) -> Callable[[], Backend]:
     def make_daq() -> Backend:
         from controller.hw.daq import DaqBackend  # imports nidaqmx lazily, and only here
 
+        if config is not None:
+            return DaqBackend(config)
         assert options.daq_config is not None
         return DaqBackend.from_config(options.daq_config)
 
     return make_daq
 
 
-def torque_loop_design(options: RuntimeOptions) -> tuple[SmithPredictorDesign, str]:
+def torque_loop_design(
+    options: RuntimeOptions, config: DaqConfig | None = None
+) -> tuple[SmithPredictorDesign, str]:
     """The torque-loop design for ``options`` and one line saying where it comes from.
+
+    For ``daq``, ``config`` is the station file already read (else it is read here).
 
     Raises ``ValueError`` (naming the file) for a station file or design file that is bad.
     """
@@ -67,7 +83,9 @@ def torque_loop_design(options: RuntimeOptions) -> tuple[SmithPredictorDesign, s
         from controller.hw.config import load_daq_config
 
         assert options.daq_config is not None
-        path = load_daq_config(options.daq_config).torque_loop_design
+        if config is None:
+            config = load_daq_config(options.daq_config)
+        path = config.torque_loop_design
         if path is not None:
             return SmithPredictorDesign.load(path), f"torque-loop design {path}"
         text = (
@@ -81,8 +99,14 @@ def torque_loop_design(options: RuntimeOptions) -> tuple[SmithPredictorDesign, s
 
 def create_process(options: RuntimeOptions) -> ControllerProcess:
     """:meth:`ControllerProcess.create` with the backend and design ``options`` ask for."""
-    design, where = torque_loop_design(options)
-    proc = ControllerProcess.create(options, backend_factory(options), design)
+    config = None
+    if options.backend == "daq":  # the station file, read once for the design and the backend
+        from controller.hw.config import load_daq_config
+
+        assert options.daq_config is not None
+        config = load_daq_config(options.daq_config)
+    design, where = torque_loop_design(options, config)
+    proc = ControllerProcess.create(options, backend_factory(options, config), design)
     if options.backend == "daq" and design.source.startswith("identified on the simulated"):
         # Said once the process is up (a refusal to start is one line of its own).
         logger.warning("station %r: %s", options.station, where)

@@ -157,7 +157,6 @@ _IDLE_MODES = (Mode.ZERO_IMPEDANCE, Mode.HOLD)
 _POWERED_STATES = frozenset({SafetyState.IDLE, SafetyState.ARMED, SafetyState.RUNNING})
 _PROGRAM_MODES = (Mode.POSITION, Mode.TORQUE)
 _LIMITS_PAYLOAD = 13  # 4 torque limits, power limit, 4 ROM minima, 4 ROM maxima
-_REQUESTS = REQUEST_OF
 #: Speed of the reference that ``RETURN_TO_RANGE`` slews into the patient range, rad/s (about
 #: 5.7 deg/s: slow enough to be watched and stopped, fast enough to end in a few seconds).
 RETURN_SPEED_RAD_S = 0.1
@@ -265,12 +264,12 @@ class Station:
         saf = self.safety
         ctl = self.controller
         K = CommandKind
-        if kind in _REQUESTS:
+        if kind in REQUEST_OF:
             if payload.size:
                 err = _payload_error(kind, payload, 0)
                 if err:
                     return False, err
-            ok, reason = saf.request(_REQUESTS[kind], tick)
+            ok, reason = saf.request(REQUEST_OF[kind], tick)
             if ok:
                 self._follow_state(tick)
             return ok, reason

@@ -87,9 +87,7 @@ def build_design(
     p = control.ss(plant_estimate)
     if not p.isdtime() or not math.isclose(float(p.dt), dt_s):
         raise ValueError(f"plant_estimate must be discrete with dt {dt_s} s")
-    if np.any(np.abs(np.asarray(p.D)) > 0):
-        raise ValueError("plant_estimate must be strictly proper (no direct feedthrough)")
-    return SmithPredictorDesign(
+    return SmithPredictorDesign(  # refuses a plant estimate with feedthrough
         DiscreteStateSpace.of(c, "controller"),
         DiscreteStateSpace.of(p, "plant_estimate"),
         int(delay_ticks),

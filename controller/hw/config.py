@@ -605,8 +605,7 @@ _OPTIONAL_SECTIONS = ("timing", "torque_loop")
 
 def _parse_torque_loop(tbl: _Table, source: str) -> Path | None:
     """``[torque_loop] design = "FILE.json"``: the design identified on this station's motors."""
-    raw = tbl.data.get("design")
-    tbl.used.add("design")
+    raw = tbl.get("design", required=False)
     tbl.refuse_unknown()
     if raw is None:
         return None

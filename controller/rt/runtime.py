@@ -91,6 +91,8 @@ from controller.rt.pacing import (
 
 __all__ = [
     "BACKENDS",
+    "DEFAULT_FOREARM_M",
+    "DEFAULT_UPPER_ARM_M",
     "GC_THRESHOLD",
     "LATE_THRESHOLD_NS",
     "PERIOD_NS",
@@ -118,9 +120,10 @@ BACKENDS = ("sim", "daq")
 SIM_START_POSE_RAD = (0.1745, 0.1745, 0.0, 0.5236)
 #: ``gc.set_threshold`` while the loop runs (after ``gc.freeze()``; see docs/runtime.md).
 GC_THRESHOLD = (20_000, 50, 1000)
-#: Arm lengths of the controller's model until the server sends the patient's fit, m.
-_UPPER_ARM_M = 0.30
-_FOREARM_M = 0.22
+#: Arm lengths of the controller's model until the server sends the patient's fit (and of the
+#: simulated plant), m.
+DEFAULT_UPPER_ARM_M = 0.30
+DEFAULT_FOREARM_M = 0.22
 _SAFE_STATES = (SafetyState.FAULT, SafetyState.ESTOP)
 
 
@@ -354,7 +357,7 @@ def build_station(
     torque loop ``design``; the safety limits are
     :class:`~controller.control.safety.SafetyLimits` ``()`` (20 N m, 250 W, the device ROM).
     """
-    model = ExoModel(_UPPER_ARM_M, _FOREARM_M)
+    model = ExoModel(DEFAULT_UPPER_ARM_M, DEFAULT_FOREARM_M)
     controller = Controller(model, design, TABLE_IV_GAINS)
     limits = SafetyLimits()
     if overrun_streak is not None:
