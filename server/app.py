@@ -27,6 +27,7 @@ from server.api.errors import install_error_handlers
 from server.api.limits import BodyLimitMiddleware
 from server.api.main import API_PREFIX, api_routers
 from server.api.security_headers import SecurityHeadersMiddleware
+from server.console.static import install_console
 from server.core.config import Settings
 from server.services import AppServices, build_services, default_controller_command
 
@@ -143,6 +144,7 @@ def create_app(
     for router in api_routers:
         app.include_router(router, prefix=API_PREFIX)
     annotate_roles(app)
+    install_console(app, svc.settings.web_dir)
     app.add_middleware(BodyLimitMiddleware)  # 413/408 before a body is parsed (limits.py)
     app.add_middleware(CloseSessionsMiddleware)
     app.add_middleware(AllowHeaderMiddleware, openapi=app.openapi)

@@ -76,6 +76,8 @@ class Settings(BaseSettings):
     allowed_origins : browser origins accepted besides the server's own (``scheme://host[:port]``,
         for a reverse proxy that rewrites ``Host``; server/api/security_headers.py)
     csp_frame_src : origins the console may frame besides its own (a viser server's page)
+    web_dir : the console's build (``npm run build`` in ``web/``), served at ``/``; default
+        ``web/dist`` of the source tree (``LIMPACT_WEB_DIR``)
     login_free_failures, login_delay_base_s, login_delay_max_s, login_forget_after_s,
     login_failures_per_source, login_failures_per_account, login_window_s : login throttling
         (server/core/ratelimit.py)
@@ -108,6 +110,7 @@ class Settings(BaseSettings):
     tls_key: Path | None = None
     allowed_origins: list[str] = Field(default_factory=list)
     csp_frame_src: list[str] = Field(default_factory=list)
+    web_dir: Path | None = None
     login_free_failures: int = Field(default=3, ge=0, le=1000)
     login_delay_base_s: float = Field(default=1.0, gt=0, le=3600.0)
     login_delay_max_s: float = Field(default=900.0, gt=0, le=24 * 3600.0)

@@ -139,6 +139,14 @@ class LiveServer:
             "user", "add", "live", "--role", "clinician", "--password-file", str(self.work / "pw")
         )
 
+    def add_user(self, username: str, role: str, password: str | None = None) -> str:
+        """Add an account with ``role`` (the server's CLI, as an admin would); its password."""
+        password = password or secrets.token_urlsafe(15)
+        pw = self.work / f"pw-{username}"
+        pw.write_text(password + "\n")
+        self._server("user", "add", username, "--role", role, "--password-file", str(pw))
+        return password
+
     def _server(self, *args: str) -> None:
         subprocess.run(
             [sys.executable, "-m", "server", *args, "--data-dir", str(self.data)],
