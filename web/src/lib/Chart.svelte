@@ -1,0 +1,153 @@
+<script lang="ts">
+  // A uPlot time-series chart: the one chart component of the console. `data` is uPlot's
+  // aligned data ([x, y1, y2, ...], typed arrays or arrays); drag to zoom, double-click to
+  // reset. Redraws when `data` changes (setData, no rebuild); rebuilt when `series` changes.
+  import uPlot from "uplot";
+  import "uplot/dist/uPlot.min.css";
+  import { onDestroy, onMount } from "svelte";
+
+  export interface SeriesSpec {
+    label: string;
+    stroke: string;
+    dash?: number[];
+    width?: number;
+    /** Index of the y scale: 0 = left ("y"), 1 = right ("y2"). */
+    axis?: 0 | 1;
+  }
+
+  interface Props {
+    title: string;
+    series: SeriesSpec[];
+    data: uPlot.AlignedData;
+    xLabel?: string;
+    yLabel?: string;
+    y2Label?: string;
+    height?: number;
+    /** Log-scaled x axis (frequency plots). */
+    xLog?: boolean;
+    /** Fixed y range [min, max]; default auto. */
+    yRange?: [number, number];
+    /** Time axis in seconds without date formatting (default true). */
+    plainX?: boolean;
+    /** Horizontal lines drawn across the plot: limits and thresholds. */
+    bands?: { value: number; color: string; label?: string }[];
+    /** Called after every draw (the telemetry benchmark measures latency here). */
+    ondraw?: () => void;
+  }
+
+  let {
+    title,
+    series,
+    data,
+    xLabel = "time (s)",
+    yLabel = "",
+    y2Label,
+    height = 220,
+    xLog = false,
+    yRange,
+    plainX = true,
+    bands = [],
+    ondraw,
+  }: Props = $props();
+
+  let host: HTMLDivElement;
+  let plot: uPlot | null = null;
+  let observer: ResizeObserver | null = null;
+
+  function options(width: number): uPlot.Options {
+    const hasY2 = series.some((s) => s.axis === 1);
+    const axes: uPlot.Axis[] = [
+      { label: xLabel, stroke: "#333" },
+      { label: yLabel, stroke: "#333", scale: "y" },
+    ];
+    if (hasY2) axes.push({ label: y2Label ?? "", stroke: "#333", scale: "y2", side: 1, grid: { show: false } });
+    const scales: uPlot.Scales = {
+      x: { time: !plainX, distr: xLog ? 3 : 1 },
+      y: yRange ? { range: yRange } : {},
+    };
+    if (hasY2) scales.y2 = {};
+    return {
+      title,
+      width,
+      height,
+      scales,
+      axes,
+      cursor: { drag: { x: true, y: false } },
+      legend: { live: true },
+      series: [
+        { label: xLabel },
+        ...series.map((s) => ({
+          label: s.label,
+          stroke: s.stroke,
+          dash: s.dash,
+          width: s.width ?? 1.5,
+          scale: s.axis === 1 ? "y2" : "y",
+          points: { show: false },
+        })),
+      ],
+      hooks: {
+        draw: [
+          (u: uPlot) => {
+            if (bands.length > 0) {
+              const ctx = u.ctx;
+              ctx.save();
+              for (const b of bands) {
+                const y = u.valToPos(b.value, "y", true);
+                if (!Number.isFinite(y)) continue;
+                ctx.strokeStyle = b.color;
+                ctx.setLineDash([6, 4]);
+                ctx.lineWidth = 1.5;
+                ctx.beginPath();
+                ctx.moveTo(u.bbox.left, y);
+                ctx.lineTo(u.bbox.left + u.bbox.width, y);
+                ctx.stroke();
+              }
+              ctx.restore();
+            }
+            ondraw?.();
+          },
+        ],
+      },
+    };
+  }
+
+  function build(): void {
+    plot?.destroy();
+    plot = new uPlot(options(Math.max(200, host.clientWidth)), data, host);
+  }
+
+  onMount(() => {
+    build();
+    observer = new ResizeObserver(() => {
+      if (plot !== null) plot.setSize({ width: Math.max(200, host.clientWidth), height });
+    });
+    observer.observe(host);
+  });
+
+  $effect(() => {
+    // rebuilt when the series (or its options) change, redrawn when only the data does
+    void series;
+    void bands;
+    void yRange;
+    if (plot !== null) build();
+  });
+
+  $effect(() => {
+    const d = data;
+    if (plot !== null) plot.setData(d, yRange === undefined);
+  });
+
+  onDestroy(() => {
+    observer?.disconnect();
+    plot?.destroy();
+    plot = null;
+  });
+</script>
+
+<figure class="chart">
+  <div bind:this={host} role="img" aria-label={title}></div>
+</figure>
+
+<style>
+  .chart { margin: 0 0 0.75rem; min-width: 0; }
+</style>
