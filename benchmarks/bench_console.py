@@ -39,7 +39,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.bench_api import RingReader, block_schedule, ratio_interval  # noqa: E402
+from bench_api import RingReader, block_schedule, ratio_interval  # noqa: E402
+
 from tests.server.live import LiveServer  # noqa: E402
 from tests.web.conftest import CHROMIUM, CHROMIUM_ARGS, WEB_DIST  # noqa: E402
 

@@ -24,7 +24,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.bench_console import DASHBOARD, _login  # noqa: E402
+from bench_console import DASHBOARD, _login  # noqa: E402
+
 from tests.server.live import LiveServer  # noqa: E402
 from tests.web.conftest import CHROMIUM, CHROMIUM_ARGS, WEB_DIST  # noqa: E402
 
