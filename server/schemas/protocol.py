@@ -23,6 +23,8 @@ __all__ = [
     "DryRunPublic",
     "DryRunRequest",
     "ProtocolBody",
+    "ProtocolPreviewJoint",
+    "ProtocolPreviewPublic",
     "ProtocolProblem",
     "ProtocolPublic",
     "ProtocolsPublic",
@@ -254,3 +256,28 @@ class DryRunPublic(BaseModel):
     power_limit_w: float
     warnings: list[str]
     joints: list[DryRunJoint]
+
+
+class ProtocolPreviewJoint(BaseModel):
+    """One joint's reference and the device's limits for it (deg where a person reads angles)."""
+
+    joint: str = Field(description="q1-q4")
+    angle_deg: list[float] = Field(description="reference angle at each of t_s, deg")
+    torque_nm: list[float] = Field(description="reference torque at each of t_s, N m")
+    torque_limit_nm: float = Field(description="the device's torque limit, N m")
+    rom_min_deg: float = Field(description="the device's range of motion, lower end, deg")
+    rom_max_deg: float = Field(description="the device's range of motion, upper end, deg")
+
+
+class ProtocolPreviewPublic(BaseModel):
+    """The reference the controller would play, decimated for a plot (nothing is stored).
+
+    The 1 kHz program is cut into at most ``max_points / 2`` spans of time; each span gives two
+    points, the smallest and the largest value of the span, so peaks survive the decimation."""
+
+    kind: Literal["torque", "position"]
+    duration_s: float
+    sample_rate_hz: float = Field(description="of the program the controller plays")
+    points: int = Field(description="length of t_s and of every joint's lists (<= 2000)")
+    t_s: list[float] = Field(description="time from the program's start, s")
+    joints: list[ProtocolPreviewJoint]

@@ -643,6 +643,23 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/protocols/preview": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /** The reference angle and torque per joint a protocol would play (nothing stored) */
+        post: operations["preview_protocol_api_v1_protocols_preview_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/protocols/{protocol_id}": {
         parameters: {
             query?: never;
@@ -1741,6 +1758,75 @@ export interface components {
              * @default 0
              */
             seed: number;
+        };
+        /**
+         * ProtocolPreviewJoint
+         * @description One joint's reference and the device's limits for it (deg where a person reads angles).
+         */
+        ProtocolPreviewJoint: {
+            /**
+             * Joint
+             * @description q1-q4
+             */
+            joint: string;
+            /**
+             * Angle Deg
+             * @description reference angle at each of t_s, deg
+             */
+            angle_deg: number[];
+            /**
+             * Torque Nm
+             * @description reference torque at each of t_s, N m
+             */
+            torque_nm: number[];
+            /**
+             * Torque Limit Nm
+             * @description the device's torque limit, N m
+             */
+            torque_limit_nm: number;
+            /**
+             * Rom Min Deg
+             * @description the device's range of motion, lower end, deg
+             */
+            rom_min_deg: number;
+            /**
+             * Rom Max Deg
+             * @description the device's range of motion, upper end, deg
+             */
+            rom_max_deg: number;
+        };
+        /**
+         * ProtocolPreviewPublic
+         * @description The reference the controller would play, decimated for a plot (nothing is stored).
+         *
+         *     The 1 kHz program is cut into at most ``max_points / 2`` spans of time; each span gives two
+         *     points, the smallest and the largest value of the span, so peaks survive the decimation.
+         */
+        ProtocolPreviewPublic: {
+            /**
+             * Kind
+             * @enum {string}
+             */
+            kind: "torque" | "position";
+            /** Duration S */
+            duration_s: number;
+            /**
+             * Sample Rate Hz
+             * @description of the program the controller plays
+             */
+            sample_rate_hz: number;
+            /**
+             * Points
+             * @description length of t_s and of every joint's lists (<= 2000)
+             */
+            points: number;
+            /**
+             * T S
+             * @description time from the program's start, s
+             */
+            t_s: number[];
+            /** Joints */
+            joints: components["schemas"]["ProtocolPreviewJoint"][];
         };
         /**
          * ProtocolProblem
@@ -6174,6 +6260,84 @@ export interface operations {
             };
             /** @description The request conflicts with the current state */
             409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The body is larger than 1048576 bytes */
+            413: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The protocol has problems: every one, with field, value and allowed range */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description The database is busy, or the controller is not connected */
+            503: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description A disk is full (the data or the recordings disk): nothing was stored */
+            507: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+        };
+    };
+    preview_protocol_api_v1_protocols_preview_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["ProtocolBody"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ProtocolPreviewPublic"];
+                };
+            };
+            /** @description Not logged in, or the session or token has expired */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The role is too low, or a cookie request lacks the CSRF token or comes from another origin */
+            403: {
                 headers: {
                     [name: string]: unknown;
                 };
