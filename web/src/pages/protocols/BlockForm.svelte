@@ -121,6 +121,7 @@
   .tools { display: flex; gap: 0.4rem; justify-content: flex-end; }
   .grid { display: grid; grid-template-columns: repeat(auto-fill, minmax(13rem, 1fr)); gap: 0 1rem; }
   .grid input, .grid select { width: 100%; }
+  .grid input[type="checkbox"] { width: auto; }
   .joints { border: none; padding: 0; margin: 0.5rem 0 0; display: flex; flex-wrap: wrap; gap: 0 1.2rem; }
   .joints legend { font-weight: 600; padding: 0; margin-bottom: 0.2rem; }
   .check { display: flex; align-items: center; gap: 0.35rem; font-weight: 400; margin: 0.2rem 0; }

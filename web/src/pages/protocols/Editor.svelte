@@ -254,13 +254,14 @@
 <style>
   .grid { display: grid; grid-template-columns: repeat(auto-fill, minmax(13rem, 1fr)); gap: 0 1rem; }
   .grid input, .grid textarea { width: 100%; }
+  .grid input[type="checkbox"] { width: auto; }
   .wide { grid-column: span 2; }
   .pose { border: none; padding: 0; margin: 0.6rem 0 0; }
   .pose legend { font-weight: 700; }
-  .check { display: flex; align-items: center; gap: 0.35rem; margin-top: 2rem; }
+  .check { display: flex; align-items: center; gap: 0.5rem; margin-top: 2rem; }
   .hint { color: var(--muted); font-size: 0.88rem; margin: 0.15rem 0 0; }
   .note { background: #fff4c2; border: 1px solid #d8b400; padding: 0.45rem 0.6rem; border-radius: 4px; }
-  .actions { position: sticky; bottom: 0; background: var(--bg); padding: 0.5rem 0; margin-bottom: 1rem; display: flex; flex-wrap: wrap; gap: 0.6rem; align-items: center; }
+  .actions { padding: 0.5rem 0; margin-bottom: 1rem; display: flex; flex-wrap: wrap; gap: 0.6rem; align-items: center; }
   .actions p, .actions ul { flex-basis: 100%; margin: 0; }
   .problems { color: #a4000f; font-weight: 600; }
   .ok { color: var(--ok); font-weight: 600; }
