@@ -93,8 +93,9 @@
     <form class="create" onsubmit={create} novalidate>
       <div>
         <label for="u-name">User name</label>
-        <input id="u-name" autocomplete="off" bind:value={username} aria-invalid={err("username") ? "true" : undefined} aria-describedby={err("username") ? "u-name-err" : "u-name-hint"} />
-        {#if err("username")}<p class="field-error" id="u-name-err">{err("username")}</p>{:else}<p class="hint" id="u-name-hint">1–64 of a–z 0–9 _ . -</p>{/if}
+        <input id="u-name" autocomplete="off" bind:value={username} aria-invalid={err("username") ? "true" : undefined} aria-describedby={err("username") ? "u-name-err u-name-hint" : "u-name-hint"} />
+        {#if err("username")}<p class="field-error" id="u-name-err">{err("username")}</p>{/if}
+        <p class="hint" id="u-name-hint">1–64 characters: a–z 0–9 _ . - (lower case, starting with a letter or digit)</p>
       </div>
       <div>
         <label for="u-role">Role</label>
@@ -105,8 +106,9 @@
       </div>
       <div>
         <label for="u-pw">Initial password</label>
-        <input id="u-pw" type="password" autocomplete="new-password" bind:value={password} aria-invalid={err("password") ? "true" : undefined} aria-describedby={err("password") ? "u-pw-err" : "u-pw-hint"} />
-        {#if err("password")}<p class="field-error" id="u-pw-err">{err("password")}</p>{:else}<p class="hint" id="u-pw-hint">Give it to the person; they change it.</p>{/if}
+        <input id="u-pw" type="password" autocomplete="new-password" bind:value={password} aria-invalid={err("password") ? "true" : undefined} aria-describedby={err("password") ? "u-pw-err u-pw-hint" : "u-pw-hint"} />
+        {#if err("password")}<p class="field-error" id="u-pw-err">{err("password")}</p>{/if}
+        <p class="hint" id="u-pw-hint">Give it to the person; they change it.</p>
       </div>
       <div class="go"><button class="primary" type="submit" disabled={creating}>{creating ? "Creating…" : "Create user"}</button></div>
       {#if err("")}<p class="field-error" role="alert">{err("")}</p>{/if}
