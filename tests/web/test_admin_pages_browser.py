@@ -113,7 +113,9 @@ def test_a_clinician_writes_a_protocol(page: Page, console: Console, errors: lis
     expect(page.get_by_text(f"Stored “{NAME}” as version 1.")).to_be_visible()
     stored = _stored(console, NAME)
     assert [(p["version"], p["body"]["blocks"][0]["amplitude_nm"]) for p in stored] == [(1, 3.0)]
-    expect(page.get_by_role("region", name="Preview of the reference").locator("canvas")).to_have_count(1)
+    expect(
+        page.get_by_role("region", name="Preview of the reference").locator("canvas")
+    ).to_have_count(1)
     _axe(page, "version view")
     _shot(page, "view")
 
@@ -123,9 +125,7 @@ def test_a_clinician_writes_a_protocol(page: Page, console: Console, errors: lis
     page.get_by_role("button", name="Save").click()
     expect(page.get_by_text("had never been run: it was changed in place")).to_be_visible()
     stored = _stored(console, NAME)
-    assert [(p["version"], p["description"]) for p in stored] == [
-        (1, "edited in the browser test")
-    ]
+    assert [(p["version"], p["description"]) for p in stored] == [(1, "edited in the browser test")]
 
     page.goto(console.url + "/#/protocols")
     page.get_by_label("Name or description contains").fill("fd browser")
@@ -211,9 +211,12 @@ def test_a_viewer_cannot_write_protocols_or_see_users(
     expect(page.get_by_role("button", name="New protocol")).to_be_disabled()
     page.get_by_role("link", name=re.compile("elbow", re.I)).first.click()
     # a viewer may preview: the plot is there, the edit is not
-    expect(page.get_by_role("region", name="Preview of the reference").locator("canvas")).to_have_count(1)
+    expect(
+        page.get_by_role("region", name="Preview of the reference").locator("canvas")
+    ).to_have_count(1)
     expect(page.get_by_role("button", name=re.compile("^Edit"))).to_be_disabled()
     _axe(page, "viewer's version view")
+    _shot(page, "viewer-view")
     page.goto(console.url + "/#/users")
     expect(page.get_by_role("alert")).to_contain_text("Admins only")
     page.goto(console.url + "/#/audit")

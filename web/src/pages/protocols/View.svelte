@@ -5,7 +5,7 @@
   import { route } from "../../lib/router.svelte";
   import { session } from "../../lib/session.svelte";
   import Preview from "./Preview.svelte";
-  import { durationText, kindLabel, summary } from "./blocks";
+  import { durationText, kindLabel, num, summary } from "./blocks";
   import { creatorName, loadCreators } from "./creators.svelte";
   import { flash } from "./flash.svelte";
 
@@ -67,7 +67,7 @@
     <dt>Created</dt><dd>{new Date(p.created_at).toLocaleString()} by {p.builtin ? "the built-in library" : creatorName(p.created_by)}</dd>
     <dt>State</dt><dd>{p.locked ? "run: this version never changes; an edit is stored as a new version" : "never run: an edit changes it in place"}</dd>
     <dt>Order</dt><dd>{p.body.randomize_order ? `random (seed ${p.body.seed})` : "as listed"}</dd>
-    {#if p.kind === "position"}<dt>Start pose</dt><dd>{(p.body.start_pose_deg ?? []).map((v, j) => `q${j + 1} ${v} deg`).join(", ")}</dd>{/if}
+    {#if p.kind === "position"}<dt>Start pose</dt><dd>{(p.body.start_pose_deg ?? []).map((v, j) => `q${j + 1} ${num(v)} deg`).join(", ")}</dd>{/if}
   </dl>
   <h2>Blocks</h2>
   <table>
@@ -75,7 +75,7 @@
     <tbody>
       {#each p.body.blocks as b, i (i)}
         <tr>
-          <td>{i + 1}</td><td>{kindLabel(b.kind)}</td><td>{summary(b)}</td><td>{b.repetitions}</td><td>{b.rest_after_s} s</td><td>{b.label}</td>
+          <td>{i + 1}</td><td>{kindLabel(b.kind)}</td><td>{summary(b)}</td><td>{b.repetitions}</td><td>{num(b.rest_after_s)} s</td><td>{b.label}</td>
         </tr>
       {/each}
     </tbody>

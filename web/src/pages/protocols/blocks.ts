@@ -197,25 +197,31 @@ export function bodyOf(d: BlockDraft): BlockIn {
   return out as unknown as BlockIn;
 }
 
+/** A number for reading: at most two decimals (the stored value keeps its digits). */
+export function num(v: number | null | undefined): string {
+  if (v === null || v === undefined) return "—";
+  return String(Number(v.toFixed(2)));
+}
+
 /** One line about a block for tables: its joints and main numbers, with units. */
 export function summary(b: BlockIn): string {
   const joints = (b.joints ?? []).map(jointName).join(", ");
   const parts: string[] = [];
   switch (b.kind) {
     case "torque_prbs":
-      parts.push(`±${b.amplitude_nm} N m`, `${b.prbs_bits} bits`, `bit ${b.bit_period_s} s`, `${b.periods} period(s)`);
+      parts.push(`±${num(b.amplitude_nm)} N m`, `${num(b.prbs_bits)} bits`, `bit ${num(b.bit_period_s)} s`, `${num(b.periods)} period(s)`);
       break;
     case "torque_multisine":
-      parts.push(`peak ${b.amplitude_nm} N m`, `${b.f_min_hz}–${b.f_max_hz} Hz`, `period ${b.period_s} s`, `${b.periods} period(s)`);
+      parts.push(`peak ${num(b.amplitude_nm)} N m`, `${num(b.f_min_hz)}–${num(b.f_max_hz)} Hz`, `period ${num(b.period_s)} s`, `${num(b.periods)} period(s)`);
       break;
     case "ramp_and_hold":
-      parts.push(`${b.amplitude_deg} deg`, `${b.velocity_deg_s} deg/s`, `hold ${b.hold_s} s`);
+      parts.push(`${num(b.amplitude_deg)} deg`, `${num(b.velocity_deg_s)} deg/s`, `hold ${num(b.hold_s)} s`);
       break;
     case "cycloid":
-      parts.push(`${b.amplitude_deg} deg`, `period ${b.period_s} s`, `hold ${b.hold_s} s`);
+      parts.push(`${num(b.amplitude_deg)} deg`, `period ${num(b.period_s)} s`, `hold ${num(b.hold_s)} s`);
       break;
     default:
-      parts.push(`${b.duration_s} s`);
+      parts.push(`${num(b.duration_s)} s`);
   }
   return (joints ? `${joints}: ` : "") + parts.join(", ");
 }
