@@ -197,10 +197,11 @@ export function bodyOf(d: BlockDraft): BlockIn {
   return out as unknown as BlockIn;
 }
 
-/** A number for reading: at most two decimals (the stored value keeps its digits). */
+/** A number for reading: two decimals, or three significant digits below 1 (0.005 stays
+ * 0.005); the stored value keeps every digit. */
 export function num(v: number | null | undefined): string {
   if (v === null || v === undefined) return "—";
-  return String(Number(v.toFixed(2)));
+  return String(Math.abs(v) >= 1 ? Number(v.toFixed(2)) : Number(v.toPrecision(3)));
 }
 
 /** One line about a block for tables: its joints and main numbers, with units. */
