@@ -1,7 +1,8 @@
 <script lang="ts">
   // A uPlot time-series chart: the one chart component of the console. `data` is uPlot's
   // aligned data ([x, y1, y2, ...], typed arrays or arrays); drag to zoom, double-click to
-  // reset. Redraws when `data` changes (setData, no rebuild); rebuilt when `series` changes.
+  // reset. Redraws when `data` changes (setData, no rebuild: cheap enough for live plots at
+  // 60 frames/s); rebuilt only when `series` or the scale options change by value.
   import uPlot from "uplot";
   import "uplot/dist/uPlot.min.css";
   import { onDestroy, onMount } from "svelte";
@@ -116,7 +117,15 @@
     plot = new uPlot(options(Math.max(200, host.clientWidth)), data, host);
   }
 
+  /** What a rebuild depends on (series and scale options): compared by value, so a parent
+   *  passing an equal new array (a live page re-rendering) does not rebuild the plot. */
+  function buildKey(): string {
+    return JSON.stringify([series, yRange ?? null, xLabel, yLabel, y2Label ?? null, xLog, plainX, title, height]);
+  }
+  let builtKey = "";
+
   onMount(() => {
+    builtKey = buildKey();
     build();
     observer = new ResizeObserver(() => {
       if (plot !== null) plot.setSize({ width: Math.max(200, host.clientWidth), height });
@@ -126,10 +135,17 @@
 
   $effect(() => {
     // rebuilt when the series (or its options) change, redrawn when only the data does
-    void series;
-    void bands;
-    void yRange;
-    if (plot !== null) build();
+    const key = buildKey();
+    if (plot !== null && key !== builtKey) {
+      builtKey = key;
+      build();
+    }
+  });
+
+  $effect(() => {
+    // bands are read by the draw hook: a change needs a redraw only
+    void JSON.stringify(bands);
+    plot?.redraw(false, false);
   });
 
   $effect(() => {

@@ -1,5 +1,162 @@
 <script lang="ts">
-  // Live plots of reference vs measured angle and torque per joint (to be built).
+  // Live plots from the telemetry stream: reference vs measured angle (deg) and torque (N m) per
+  // joint, the last `windowS` seconds, redrawn on every animation frame that brought new samples
+  // (up to the display's rate, >= 30 frames/s). Each joint keeps a ring of its four channels
+  // (q, ref_q, tau_meas, tau_ref: the controller's names, controller/control/station.py); a
+  // window is min/max-decimated to the chart's pixel width. The patient's limits in force are
+  // drawn as dashed lines.
+  import { onDestroy, onMount } from "svelte";
+  import Chart, { type SeriesSpec } from "./Chart.svelte";
+  import { RingBuffer, type AlignedData } from "./ringbuffer";
+  import type { HelloMessage, SampleFrame } from "./stream";
+  import { telemetry } from "./telemetry.svelte";
+
+  interface Props {
+    /** Joints to plot, 1-4 (default all). */
+    joints?: number[];
+    /** Seconds of history shown (default 10). */
+    windowS?: number;
+  }
+  let { joints = [1, 2, 3, 4], windowS = 10 }: Props = $props();
+
+  const JOINT_TITLE: Record<number, string> = {
+    1: "q1 shoulder abduction",
+    2: "q2 shoulder flexion",
+    3: "q3 shoulder rotation",
+    4: "q4 elbow flexion",
+  };
+  const RAD_TO_DEG = 180 / Math.PI;
+  const ANGLE_SERIES: SeriesSpec[] = [
+    { label: "reference (deg)", stroke: "#d46a00", dash: [6, 4], width: 1.5 },
+    { label: "measured (deg)", stroke: "#0b5cad", width: 1.8 },
+  ];
+  const TORQUE_SERIES: SeriesSpec[] = [
+    { label: "reference (N m)", stroke: "#d46a00", dash: [6, 4], width: 1.5 },
+    { label: "measured (N m)", stroke: "#17713a", width: 1.8 },
+  ];
+
+  function channelsOf(j: number): string[] {
+    return [`q_q${j}`, `ref_q_q${j}`, `tau_meas_q${j}`, `tau_ref_q${j}`];
+  }
+
+  const valid = $derived(joints.filter((j) => Number.isInteger(j) && j >= 1 && j <= 4));
+  let rings: Map<number, RingBuffer> = new Map();
+  let helloSeen: HelloMessage | null = null;
+  let dirty = false;
+  let newest: { epoch: number; t: number } | null = null;
+  let raf = 0;
+  let unsubscribe: (() => void) | null = null;
+  let width = $state(600);
+  const empty = (): AlignedData => [new Float64Array(0), new Float64Array(0), new Float64Array(0)];
+  let angleData = $state<Record<number, AlignedData>>({});
+  let torqueData = $state<Record<number, AlignedData>>({});
+
+  function makeRings(hello: HelloMessage): void {
+    const rate = hello.rate_hz > 0 ? hello.rate_hz : 1000;
+    const cap = Math.ceil((windowS + 2) * rate);
+    const names = hello.channels.map((c) => c.name);
+    rings = new Map();
+    for (const j of valid) {
+      const r = new RingBuffer(channelsOf(j), cap);
+      r.setChannels(names);
+      rings.set(j, r);
+    }
+    helloSeen = hello;
+  }
+
+  function onFrame(frame: SampleFrame, hello: HelloMessage): void {
+    if (hello !== helloSeen) makeRings(hello);
+    for (const r of rings.values()) r.push(frame);
+    if (frame.n > 0) {
+      newest = { epoch: frame.epochUnixS, t: frame.t[frame.n - 1] };
+      dirty = true;
+    }
+  }
+
+  function draw(): void {
+    raf = requestAnimationFrame(draw);
+    if (!dirty) return;
+    dirty = false;
+    const points = Math.max(100, Math.floor(width >= 900 ? width / 2 : width)); // one chart's pixel width
+    const a: Record<number, AlignedData> = {};
+    const tq: Record<number, AlignedData> = {};
+    for (const [j, r] of rings) {
+      const [x, q, rq, tm, tr] = r.window(windowS, points, [RAD_TO_DEG, RAD_TO_DEG, 1, 1]);
+      a[j] = [x, rq, q];
+      tq[j] = [x, tr, tm];
+    }
+    angleData = a;
+    torqueData = tq;
+  }
+
+  /** Called by the first chart after each draw: the end-to-end latency of what it shows. */
+  function drawn(): void {
+    if (newest !== null) telemetry.markDrawn(newest.epoch, newest.t);
+  }
+
+  onMount(() => {
+    const wanted = valid.flatMap(channelsOf);
+    unsubscribe = telemetry.onFrame(onFrame, { channels: wanted, maxRows: null });
+    raf = requestAnimationFrame(draw);
+  });
+  onDestroy(() => {
+    unsubscribe?.();
+    cancelAnimationFrame(raf);
+  });
+
+  const limits = $derived(telemetry.state?.limits ?? null);
+  function angleBands(j: number): { value: number; color: string }[] {
+    if (limits === null) return [];
+    return [
+      { value: limits.q_min_deg[j - 1], color: "#c4001a" },
+      { value: limits.q_max_deg[j - 1], color: "#c4001a" },
+    ];
+  }
+  function torqueBands(j: number): { value: number; color: string }[] {
+    if (limits === null) return [];
+    return [
+      { value: limits.tau_max_nm[j - 1], color: "#c4001a" },
+      { value: -limits.tau_max_nm[j - 1], color: "#c4001a" },
+    ];
+  }
+  const noChannels = $derived(telemetry.hello !== null && telemetry.hello.channels.length === 0);
 </script>
 
-<p>Live plots are not built yet.</p>
+<section class="live" aria-label="Live plots">
+  {#if !telemetry.connected}
+    <p class="note" role="status">No live data: connection to the console lost. Reconnecting…</p>
+  {:else if noChannels}
+    <p class="note" role="status">No controller attached: nothing to plot.</p>
+  {/if}
+  <div class="grid" bind:clientWidth={width}>
+    {#each valid as j, i (j)}
+      <div class="joint">
+        <Chart
+          title={`${JOINT_TITLE[j]}: angle`}
+          series={ANGLE_SERIES}
+          data={angleData[j] ?? empty()}
+          yLabel="angle (deg)"
+          height={180}
+          bands={angleBands(j)}
+          ondraw={i === 0 ? drawn : undefined}
+        />
+      </div>
+      <div class="joint">
+        <Chart
+          title={`${JOINT_TITLE[j]}: torque`}
+          series={TORQUE_SERIES}
+          data={torqueData[j] ?? empty()}
+          yLabel="torque (N m)"
+          height={180}
+          bands={torqueBands(j)}
+        />
+      </div>
+    {/each}
+  </div>
+</section>
+
+<style>
+  .grid { display: grid; grid-template-columns: repeat(2, minmax(0, 1fr)); gap: 0 1rem; }
+  .note { background: #fff4c2; padding: 0.4rem 0.6rem; border-radius: 4px; }
+  @media (max-width: 900px) { .grid { grid-template-columns: 1fr; } }
+</style>
