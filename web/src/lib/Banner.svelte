@@ -7,7 +7,7 @@
   import { csrfToken } from "./api";
   import { alarms, conditions, SUPPLY_LOW_PA, type Priority } from "./alarms.svelte";
   import { session } from "./session.svelte";
-  import { telemetry } from "./telemetry.svelte";
+  import { telemetry, WATCHDOG_MS } from "./telemetry.svelte";
 
   /** The documented STOP shortcut (docs/console.md): one key, no modifier, works everywhere. */
   const STOP_KEY = "F2";
@@ -101,6 +101,7 @@
       connected: telemetry.connected,
       problem: telemetry.lastProblem,
       everConnected,
+      graceOver: telemetry.now - telemetry.startedAt > WATCHDOG_MS,
       state: st,
       notResponding,
       heartbeatAgeS: hbAge,
@@ -151,7 +152,7 @@
       <div class={`fact state ${stateClass}`}>
         <dt>Controller</dt>
         <dd data-testid="controller-state">
-          {#if !telemetry.connected}unknown{:else if st?.connected === false}not attached{:else}{st?.state ?? "—"}{#if st?.estop_active} (E-STOP){/if}{/if}
+          {#if !telemetry.connected}unknown{:else if st?.connected === false}not attached{:else}{st?.state ?? "—"}{#if st?.estop_active && st.state !== "ESTOP"} (E-STOP){/if}{/if}
         </dd>
         <dd class="sub">mode {st?.mode ?? "—"}{#if st?.trial} · trial {st.trial.progress_pct.toFixed(0)} %{/if}</dd>
       </div>

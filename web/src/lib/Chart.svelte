@@ -59,7 +59,7 @@
     const hasY2 = series.some((s) => s.axis === 1);
     const axes: uPlot.Axis[] = [
       { label: xLabel, stroke: "#333" },
-      { label: yLabel, stroke: "#333", scale: "y" },
+      { label: yLabel, stroke: "#333", scale: "y", size: 58 },
     ];
     if (hasY2) axes.push({ label: y2Label ?? "", stroke: "#333", scale: "y2", side: 1, grid: { show: false } });
     const scales: uPlot.Scales = {
@@ -145,7 +145,8 @@
   $effect(() => {
     // bands are read by the draw hook: a change needs a redraw only
     void JSON.stringify(bands);
-    plot?.redraw(false, false);
+    // (uPlot cannot draw axes before it has data: an empty plot is left alone)
+    if (plot !== null && plot.data[0].length > 0) plot.redraw(false, false);
   });
 
   $effect(() => {

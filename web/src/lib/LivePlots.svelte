@@ -1,11 +1,11 @@
 <script lang="ts">
   // Live plots from the telemetry stream: reference vs measured angle (deg) and torque (N m) per
-  // joint, the last `windowS` seconds, redrawn on every animation frame that brought new samples
-  // (up to the display's rate, >= 30 frames/s). Each joint keeps a ring of its four channels
+  // joint, the last `windowS` seconds, redrawn on animation frames that brought new samples
+  // (at most ~40 per second, >= 30 frames/s). Each joint keeps a ring of its four channels
   // (q, ref_q, tau_meas, tau_ref: the controller's names, controller/control/station.py); a
   // window is min/max-decimated to the chart's pixel width. The patient's limits in force are
   // drawn as dashed lines.
-  import { onDestroy, onMount } from "svelte";
+  import { flushSync, onDestroy, onMount } from "svelte";
   import Chart, { type SeriesSpec } from "./Chart.svelte";
   import { RingBuffer, type AlignedData } from "./ringbuffer";
   import type { HelloMessage, SampleFrame } from "./stream";
@@ -48,8 +48,8 @@
   let unsubscribe: (() => void) | null = null;
   let width = $state(600);
   const empty = (): AlignedData => [new Float64Array(0), new Float64Array(0), new Float64Array(0)];
-  let angleData = $state<Record<number, AlignedData>>({});
-  let torqueData = $state<Record<number, AlignedData>>({});
+  let angleData = $state.raw<Record<number, AlignedData>>({});
+  let torqueData = $state.raw<Record<number, AlignedData>>({});
 
   function makeRings(hello: HelloMessage): void {
     const rate = hello.rate_hz > 0 ? hello.rate_hz : 1000;
@@ -73,9 +73,21 @@
     }
   }
 
+  /** At most ~40 redraws per second (>= 30 frames/s asked), and no more often than keeps the
+   *  drawing (window + uPlot's paint of every chart) under a quarter of the main thread: on a
+   *  busy machine the plots slow down, the stream's messages (the banner's state) and a STOP
+   *  click do not queue behind them. */
+  const MIN_DRAW_MS = 24;
+  const DRAW_SHARE = 0.25;
+  let lastDraw = 0;
+  let drawCostMs = 0;
+
   function draw(): void {
     raf = requestAnimationFrame(draw);
     if (!dirty) return;
+    const t0 = performance.now();
+    if (t0 - lastDraw < Math.max(MIN_DRAW_MS, drawCostMs / DRAW_SHARE)) return;
+    lastDraw = t0;
     dirty = false;
     const points = Math.max(100, Math.floor(width >= 900 ? width / 2 : width)); // one chart's pixel width
     const a: Record<number, AlignedData> = {};
@@ -87,6 +99,11 @@
     }
     angleData = a;
     torqueData = tq;
+    flushSync(); // the charts' setData now; uPlot paints in the microtasks it queued
+    queueMicrotask(() => {
+      // runs after uPlot's paint microtasks: the whole cost of this redraw (smoothed)
+      drawCostMs = 0.7 * drawCostMs + 0.3 * (performance.now() - t0);
+    });
   }
 
   /** Called by the first chart after each draw: the end-to-end latency of what it shows. */

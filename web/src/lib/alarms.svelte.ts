@@ -45,6 +45,8 @@ export interface AlarmInputs {
   /** Why the connection is down (shown with the alarm). */
   problem: string | null;
   everConnected: boolean;
+  /** The first connection attempt has had its watchdog time (no alarm before it). */
+  graceOver: boolean;
   state: StateMessage | null;
   notResponding: boolean;
   heartbeatAgeS: number | null;
@@ -62,6 +64,7 @@ function mpa(pa: number): string {
 export function conditions(i: AlarmInputs): Condition[] {
   const out: Condition[] = [];
   if (!i.connected) {
+    if (!i.everConnected && !i.graceOver) return out;
     out.push({
       key: "connection",
       priority: "high",
@@ -77,11 +80,10 @@ export function conditions(i: AlarmInputs): Condition[] {
     out.push({ key: "no-controller", priority: "high", text: "No controller attached: the station cannot move" });
   }
   if (i.notResponding) {
-    const age = i.heartbeatAgeS;
     out.push({
       key: "not-responding",
       priority: "high",
-      text: `Controller not responding${age !== null ? `: no heartbeat for ${age.toFixed(2)} s` : ""}`,
+      text: "Controller not responding: its heartbeat stopped (the banner's Heartbeat shows its age)",
     });
   }
   if (st.estop_active) {
@@ -109,17 +111,20 @@ export function conditions(i: AlarmInputs): Condition[] {
       text: `Supply pressure low: ${mpa(st.supply_pressure_pa)} < ${mpa(SUPPLY_LOW_PA)}`,
     });
   }
-  if (!i.notResponding && i.heartbeatAgeS !== null && i.heartbeatAgeS > HEARTBEAT_LATE_S) {
+  // late: as the server last saw it (not aged here: the 10 Hz state messages would age it
+  // by up to 100 ms between them)
+  const hb = st.controller_heartbeat_age_s;
+  if (!i.notResponding && hb !== null && hb > HEARTBEAT_LATE_S) {
     out.push({
       key: "hb-late",
       priority: "medium",
-      text: `Controller heartbeat late: ${(i.heartbeatAgeS * 1000).toFixed(0)} ms old`,
+      text: `Controller heartbeat late (over ${(HEARTBEAT_LATE_S * 1000).toFixed(0)} ms old)`,
     });
   } else if (st.server_heartbeat_age_s !== null && st.server_heartbeat_age_s > HEARTBEAT_LATE_S) {
     out.push({
       key: "hb-late-server",
       priority: "medium",
-      text: `Server heartbeat late: ${(st.server_heartbeat_age_s * 1000).toFixed(0)} ms old`,
+      text: `Server heartbeat to the controller late (over ${(HEARTBEAT_LATE_S * 1000).toFixed(0)} ms old)`,
     });
   }
   if (i.restartSeenAt > 0 && i.now - i.restartSeenAt < LOW_HOLD_MS) {

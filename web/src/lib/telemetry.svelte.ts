@@ -22,10 +22,16 @@ export const WATCHDOG_MS = 1000;
 /** Reconnection backoff (ms): doubles from the first to the last. */
 export const BACKOFF_MS = [250, 500, 1000, 2000] as const;
 /** Controller heartbeat older than this (aged client-side between messages): not responding (s). */
-export const HEARTBEAT_STALE_S = 0.25;
+export const HEARTBEAT_STALE_S = 0.3;
 /** Heartbeat older than this (controller's or the server's): late, a medium alarm (s). */
 export const HEARTBEAT_LATE_S = 0.05;
 const LATENCY_KEEP = 1000;
+/** Frame rates asked for, by load level: when frames arrive late (the browser cannot keep up,
+ *  the state messages would queue behind them) the console asks for fewer. */
+export const FPS_LEVELS = [60, 30, 15, 8] as const;
+/** Frames arriving later than this (s) step the rate down; below LAG_OK_S for 3 s step it up. */
+const LAG_HIGH_S = 0.25;
+const LAG_OK_S = 0.08;
 
 export type FrameListener = (frame: SampleFrame, hello: HelloMessage) => void;
 
@@ -60,6 +66,8 @@ class Telemetry {
   /** The last error message the server sent about our subscription. */
   lastServerError = $state<string | null>(null);
 
+  /** Date.now() (ms) when start() was called. */
+  startedAt = 0;
   private ws: WebSocket | null = null;
   private listeners = new Set<Listener>();
   private attempt = 0;
@@ -71,11 +79,18 @@ class Telemetry {
   private latencies: number[] = [];
   private latencyNext = 0;
   frames = 0;
+  /** How late the newest sample of the last frame arrived (s): wall clock minus its time. */
+  arrivalLagS = NaN;
+  /** Index into FPS_LEVELS of the rate asked for. */
+  fpsLevel = $state(0);
+  private lagOkSince = 0;
+  private levelChangedAt = 0;
 
   /** Start the connection (idempotent): the banner does it once logged in. */
   start(): void {
     if (this.running) return;
     this.running = true;
+    this.startedAt = Date.now();
     this.attempt = 0;
     this.open();
     this.tickTimer = setInterval(() => this.tick(), 100);
@@ -206,6 +221,7 @@ class Telemetry {
       }
       this.frames += 1;
       this.framesThisSecond += 1;
+      if (frame.n > 0) this.arrivalLagS = t / 1000 - (frame.epochUnixS + frame.t[frame.n - 1]);
       if (frame.droppedTotal !== this.droppedTotal) this.droppedTotal = frame.droppedTotal;
       const hello = this.hello;
       if (hello === null) return;
@@ -256,7 +272,7 @@ class Telemetry {
       else if (channels !== null) for (const c of l.channels) if (known.has(c) && !channels.includes(c)) channels.push(c);
       maxRows = l.maxRows === null || maxRows === null ? null : Math.max(maxRows, l.maxRows);
     }
-    let maxFps = 60;
+    let maxFps: number = FPS_LEVELS[this.fpsLevel];
     if (this.listeners.size === 0) {
       // nobody plots: one channel at 1 frame/s keeps the stream (and its state messages) cheap
       channels = [this.hello.channels[0].name];
@@ -269,6 +285,28 @@ class Telemetry {
     ws.send(JSON.stringify(sub));
   }
 
+  /** Step the asked frame rate down when frames arrive late, up when they are on time again. */
+  private adapt(t: number): void {
+    const lag = this.arrivalLagS;
+    if (!this.connected || !Number.isFinite(lag) || this.listeners.size === 0) return;
+    if (lag > LAG_HIGH_S) {
+      this.lagOkSince = 0;
+      // one step per second at most: the backlog needs time to drain after a step
+      if (this.fpsLevel < FPS_LEVELS.length - 1 && t - this.levelChangedAt > 1000) {
+        this.fpsLevel += 1;
+        this.levelChangedAt = t;
+        this.sendSubscription();
+      }
+    } else if (lag < LAG_OK_S) {
+      if (this.lagOkSince === 0) this.lagOkSince = t;
+      if (this.fpsLevel > 0 && t - this.lagOkSince > 3000 && t - this.levelChangedAt > 3000) {
+        this.fpsLevel -= 1;
+        this.levelChangedAt = t;
+        this.sendSubscription();
+      }
+    } else this.lagOkSince = 0;
+  }
+
   private tick(): void {
     const t = Date.now();
     this.now = t;
@@ -277,6 +315,7 @@ class Telemetry {
       this.framesThisSecond = 0;
       this.fpsWindowStart = t;
     }
+    this.adapt(t);
     if (this.ws !== null && this.lastMessageAt > 0 && t - this.lastMessageAt > WATCHDOG_MS) {
       if (this.connected) {
         this.connected = false;
@@ -315,6 +354,12 @@ const debugView = Object.freeze({
   },
   get state(): StateMessage | null {
     return telemetry.state === null ? null : (JSON.parse(JSON.stringify(telemetry.state)) as StateMessage);
+  },
+  get askedFps(): number {
+    return FPS_LEVELS[telemetry.fpsLevel];
+  },
+  get arrivalLagS(): number {
+    return telemetry.arrivalLagS;
   },
   latency() {
     return telemetry.latency();
