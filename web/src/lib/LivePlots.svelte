@@ -79,6 +79,7 @@
    *  click do not queue behind them. */
   const MIN_DRAW_MS = 24;
   const DRAW_SHARE = 0.25;
+  const LAG_YIELD_S = 0.2;
   let lastDraw = 0;
   let drawCostMs = 0;
 
@@ -86,7 +87,10 @@
     raf = requestAnimationFrame(draw);
     if (!dirty) return;
     const t0 = performance.now();
-    if (t0 - lastDraw < Math.max(MIN_DRAW_MS, drawCostMs / DRAW_SHARE)) return;
+    // frames arriving late mean the main thread is short of time (the paint of the charts is
+    // mostly outside JS, so it is not in drawCostMs): yield to the stream, 2 redraws/s at most
+    const lagging = telemetry.arrivalLagS > LAG_YIELD_S;
+    if (t0 - lastDraw < (lagging ? 500 : Math.max(MIN_DRAW_MS, drawCostMs / DRAW_SHARE))) return;
     lastDraw = t0;
     dirty = false;
     const points = Math.max(100, Math.floor(width >= 900 ? width / 2 : width)); // one chart's pixel width

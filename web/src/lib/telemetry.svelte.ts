@@ -2,7 +2,7 @@
 // stream.ts, docs/console.md) shared by every component. Reactive state for the banner and the
 // pages (connected, hello, the latest state message, frames/s, dropped frames), frame listeners
 // for the live plots (`onFrame`), reconnection with backoff (250 ms .. 2 s) without a reload,
-// and a watchdog: no message for 1 s means "connection to the console lost".
+// and a watchdog: no message for 0.75 s means "connection to the console lost".
 //
 // The end-to-end latency of every drawn frame (wall clock now minus the wall-clock time of the
 // newest sample drawn) is kept for the last 1000 draws; `window.__limpactTelemetry` exposes a
@@ -17,8 +17,10 @@ import {
   type SubscribeMessage,
 } from "./stream";
 
-/** No message for this long: the connection counts as lost (ms). */
-export const WATCHDOG_MS = 1000;
+/** No message for this long: the connection counts as lost (ms). State messages come at 10 Hz,
+ *  so this is 7 missed in a row; with the 50 ms check the alarm shows within 0.9 s of the last
+ *  message (the brief: within 1 s of the server stopping). */
+export const WATCHDOG_MS = 750;
 /** Reconnection backoff (ms): doubles from the first to the last. */
 export const BACKOFF_MS = [250, 500, 1000, 2000] as const;
 /** Controller heartbeat older than this (aged client-side between messages): not responding (s). */
@@ -57,7 +59,7 @@ class Telemetry {
   lastMessageAt = $state(0);
   /** Date.now() (ms) when the latest state message arrived. */
   stateAt = $state(0);
-  /** A clock for ageing values between messages (ms, updated every 100 ms). */
+  /** A clock for ageing values between messages (ms, updated every 50 ms). */
   now = $state(Date.now());
   framesPerS = $state(0);
   droppedTotal = $state(0);
@@ -93,7 +95,7 @@ class Telemetry {
     this.startedAt = Date.now();
     this.attempt = 0;
     this.open();
-    this.tickTimer = setInterval(() => this.tick(), 100);
+    this.tickTimer = setInterval(() => this.tick(), 50);
   }
 
   /** Close the connection (logout). */
