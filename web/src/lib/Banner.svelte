@@ -87,6 +87,10 @@
     return telemetry.heartbeatAgeS();
   });
 
+  /** As the server last saw it; aged here only once it is stale (between the 10 Hz state
+   *  messages ageing would make a healthy heartbeat look up to 100 ms old). */
+  const hbShown = $derived(notResponding ? hbAge : (st?.controller_heartbeat_age_s ?? null));
+
   $effect(() => {
     if (telemetry.connected) everConnected = true;
   });
@@ -161,7 +165,7 @@
         <dd class:warn={notResponding}>
           {#if !telemetry.connected || st?.connected === false}—{:else if notResponding}NOT RESPONDING{:else}ok{/if}
         </dd>
-        <dd class="sub">{hbAge === null ? "—" : `${(hbAge * 1000).toFixed(0)} ms old`}</dd>
+        <dd class="sub">{hbShown === null ? "—" : `${(hbShown * 1000).toFixed(0)} ms old`}</dd>
       </div>
       <div class="fact">
         <dt>Loop (10 s)</dt>
