@@ -78,7 +78,7 @@
     {#if statusError}<p class="field-error" role="alert">Status unavailable: {statusError}</p>{/if}
     <dl class="kv">
       <dt>Station</dt><dd>{c?.station ?? telemetry.hello?.station ?? "—"}</dd>
-      <dt>State (live)</dt><dd data-testid="station-state">{telemetry.connected ? (st?.state ?? "—") : "unknown (no stream)"}</dd>
+      <dt>State (live)</dt><dd data-testid="station-state">{telemetry.connected ? (st?.state ?? "—") : `${c?.safety_state ?? "unknown"} (from the 2 s status poll: no live stream)`}</dd>
       <dt>Mode</dt><dd>{st?.mode ?? c?.mode ?? "—"}</dd>
       <dt>Attached / alive</dt><dd>{c ? `${c.attached ? "attached" : "not attached"}, ${c.alive ? "alive" : "NOT alive"}` : "—"}</dd>
       <dt>Process id</dt><dd>{c?.pid ?? "—"}</dd>
