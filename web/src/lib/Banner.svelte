@@ -89,7 +89,7 @@
 
   /** As the server last saw it; aged here only once it is stale (between the 10 Hz state
    *  messages ageing would make a healthy heartbeat look up to 100 ms old). */
-  const hbShown = $derived(notResponding ? hbAge : (st?.controller_heartbeat_age_s ?? null));
+  const hbShown = $derived(!telemetry.connected ? null : notResponding ? hbAge : (st?.controller_heartbeat_age_s ?? null));
 
   $effect(() => {
     if (telemetry.connected) everConnected = true;
