@@ -79,6 +79,8 @@ class Telemetry {
   private framesThisSecond = 0;
   private fpsWindowStart = Date.now();
   private latencies: number[] = [];
+  /** Connections opened again after a loss (not the first). */
+  reconnects = 0;
   private latencyNext = 0;
   frames = 0;
   /** How late the newest sample of the last frame arrived (s): wall clock minus its time. */
@@ -129,6 +131,12 @@ class Telemetry {
     if (this.latencies.length < LATENCY_KEEP) this.latencies.push(lat);
     else this.latencies[this.latencyNext] = lat;
     this.latencyNext = (this.latencyNext + 1) % LATENCY_KEEP;
+  }
+
+  /** The kept latencies (s), oldest first. */
+  latencySamples(): number[] {
+    if (this.latencies.length < LATENCY_KEEP) return [...this.latencies];
+    return [...this.latencies.slice(this.latencyNext), ...this.latencies.slice(0, this.latencyNext)];
   }
 
   /** p50/p99/max of the kept latencies (s) and their count. */
@@ -202,6 +210,7 @@ class Telemetry {
     this.attempt += 1;
     this.reconnectTimer = setTimeout(() => {
       this.reconnectTimer = null;
+      this.reconnects += 1;
       this.open();
     }, delay);
   }
@@ -365,6 +374,14 @@ const debugView = Object.freeze({
   },
   latency() {
     return telemetry.latency();
+  },
+  /** Every kept latency (s), oldest first (the telemetry benchmark). */
+  latencies(): number[] {
+    return telemetry.latencySamples();
+  },
+  /** Frames received, frames the server dropped for this page, reconnections (the soak). */
+  counters(): { frames: number; dropped: number; reconnects: number } {
+    return { frames: telemetry.frames, dropped: telemetry.droppedTotal, reconnects: telemetry.reconnects };
   },
 });
 
