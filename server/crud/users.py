@@ -72,8 +72,11 @@ def create_user(
     username: str,
     role: str,
     password: str,
+    must_change_password: bool = False,
 ) -> User:
-    """Create an account (audited as ``user.create``)."""
+    """Create an account (audited as ``user.create``). ``must_change_password``: the password
+    is a one-time one (the first start's admin, an account an admin made through the API);
+    every route but the password change refuses until its user has changed it."""
     name = username.strip().lower()
     Role.parse(role)
     try:
@@ -82,7 +85,12 @@ def create_user(
         raise InvalidError(("body", "password"), str(exc)) from None
     if get_user_by_username(session=session, username=name) is not None:
         raise ConflictError(f"user {name!r} already exists")
-    user = User(username=name, role=Role.parse(role).label, password_hash=passwords.hash(password))
+    user = User(
+        username=name,
+        role=Role.parse(role).label,
+        password_hash=passwords.hash(password),
+        must_change_password=must_change_password,
+    )
     session.add(user)
     session.flush()
     audit.append(
@@ -111,12 +119,15 @@ def set_password(
     user: User,
     password: str,
 ) -> None:
-    """Set a new password and end the user's sessions (audited as ``user.password``)."""
+    """Set a new password and end the user's sessions (audited as ``user.password``). A user
+    who sets their own password (``actor`` is ``user``) no longer must change it."""
     try:
         check_password_policy(password)
     except ValueError as exc:
         raise InvalidError(("body", "password"), str(exc)) from None
     user.password_hash = passwords.hash(password)
+    if actor is not None and actor.id == user.id:
+        user.must_change_password = False
     user.updated_at = utcnow()
     now = utcnow()
     for auth in session.execute(
@@ -197,5 +208,6 @@ def bootstrap_admin(*, session: Session, passwords: Passwords, key: bytes) -> st
         username="admin",
         role="admin",
         password=password,
+        must_change_password=True,
     )
     return password

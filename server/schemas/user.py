@@ -77,6 +77,10 @@ class UserPublic(BaseModel):
     username: str
     role: RoleName
     is_active: bool
+    must_change_password: bool = Field(
+        description="the password is a one-time one: every route but POST "
+        "/api/v1/auth/me/password (and me, logout) answers 403 until it is changed"
+    )
     created_at: dt.datetime
     updated_at: dt.datetime
 
@@ -123,6 +127,10 @@ class LoginResponse(BaseModel):
     csrf_token: str
     expires_at: dt.datetime
     idle_timeout_s: float
+    must_change_password: bool = Field(
+        description="the user's password is a one-time one: change it first "
+        "(POST /api/v1/auth/me/password); other routes answer 403 until then"
+    )
 
 
 class TokenForm(BaseModel):

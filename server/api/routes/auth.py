@@ -127,6 +127,7 @@ def login(
         csrf_token=services.keys.csrf_token(auth.token_hash),
         expires_at=auth.expires_at,
         idle_timeout_s=s.session_idle_timeout_s,
+        must_change_password=grant.user.must_change_password,
     )
 
 

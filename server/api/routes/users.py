@@ -30,7 +30,11 @@ def list_users(
 
 
 @router.post(
-    "", response_model=UserPublic, status_code=201, responses=CONFLICT, summary="Create a user"
+    "",
+    response_model=UserPublic,
+    status_code=201,
+    responses=CONFLICT,
+    summary="Create a user (who must change the password at the first login)",
 )
 def create_user(
     body: UserCreate, session: SessionDep, admin: AdminUser, services: ServicesDep
@@ -43,6 +47,7 @@ def create_user(
         username=body.username,
         role=body.role,
         password=body.password,
+        must_change_password=True,  # the admin chose it: the user changes it at first login
     )
     session.commit()
     return UserPublic.model_validate(user)
