@@ -323,6 +323,9 @@ def _serve(args: argparse.Namespace) -> int:
         log_level="info",
         access_log=False,
         http=CoalescingHttpToolsProtocol,
+        # The telemetry stream (/api/v1/stream): the websockets library's sans-I/O protocol
+        # (its legacy one is deprecated); it waits for the socket to drain before each send.
+        ws="websockets-sansio",
         # HTTPS, and the session cookie Secure with it (Settings: tls_cert forces cookie_secure).
         ssl_certfile=str(settings.tls_cert) if settings.tls_cert else None,
         ssl_keyfile=str(settings.tls_key) if settings.tls_key else None,

@@ -23,7 +23,7 @@ from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import BackgroundTasks, Depends, FastAPI, HTTPException, Request
+from fastapi import BackgroundTasks, Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from fastapi.security import APIKeyCookie, OAuth2PasswordBearer
@@ -53,15 +53,22 @@ __all__ = [
     "ServicesDep",
     "SessionDep",
     "ViewerUser",
+    "WebSocketRefusedError",
     "annotate_roles",
     "authenticate_before_body",
     "required_role",
+    "websocket_principal",
 ]
 
 SESSION_COOKIE = "limpact_session"
 CSRF_HEADER = "X-CSRF-Token"
 WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 _TOUCH_EVERY_S = 60.0
+#: What an account whose password must be changed may still reach (its login passes).
+PASSWORD_CHANGE_PATHS = frozenset(
+    {"/api/v1/auth/me", "/api/v1/auth/me/password", "/api/v1/auth/logout"}
+)
+PASSWORD_CHANGE_REQUIRED = "password change required: POST /api/v1/auth/me/password first"
 
 _bearer = OAuth2PasswordBearer(tokenUrl="/api/v1/auth/token", auto_error=False)
 # Only documented (annotate_roles): the login dependencies read the cookie from the request.
@@ -158,20 +165,11 @@ def _look_up(services: AppServices, token: str, key: str) -> tuple[AuthSession, 
     return found
 
 
-def _admit(
-    request: Request,
-    services: AppServices,
-    found: tuple[AuthSession, User] | None,
-    via: str,
-    *,
-    check_origin: bool = True,
-) -> tuple[Principal, bool]:
-    """The caller and whether its idle clock should be advanced; 401/403 if not admitted.
-
-    ``check_origin=False`` (the e-stop only) skips the Origin / Sec-Fetch-Site rule but not the
-    CSRF token: a page of another site cannot press it without the token, and a press must not
-    be refused because a reverse proxy rewrote ``Host`` for a browser that sends no
-    ``Sec-Fetch-Site``."""
+def _valid_login(
+    services: AppServices, found: tuple[AuthSession, User] | None, via: str
+) -> tuple[AuthSession, User]:
+    """The login and its user if they are valid now; 401 (as :class:`HTTPException`) if not:
+    unknown, of the other kind, ended, expired, idle too long, or of a disabled account."""
     if found is None:
         raise _unauthorized("the token is not valid; log in again")
     auth, user = found
@@ -187,6 +185,27 @@ def _admit(
     idle = services.settings.session_idle_timeout_s
     if via == "cookie" and (now - auth.last_seen_at).total_seconds() > idle:
         raise _unauthorized(f"the session was idle for more than {idle:g} s; log in again")
+    return auth, user
+
+
+def _admit(
+    request: Request,
+    services: AppServices,
+    found: tuple[AuthSession, User] | None,
+    via: str,
+    *,
+    check_origin: bool = True,
+) -> tuple[Principal, bool]:
+    """The caller and whether its idle clock should be advanced; 401/403 if not admitted.
+
+    ``check_origin=False`` (the e-stop only) skips the Origin / Sec-Fetch-Site rule but not the
+    CSRF token: a page of another site cannot press it without the token, and a press must not
+    be refused because a reverse proxy rewrote ``Host`` for a browser that sends no
+    ``Sec-Fetch-Site``."""
+    auth, user = _valid_login(services, found, via)
+    now = utcnow()
+    if user.must_change_password and request.url.path not in PASSWORD_CHANGE_PATHS:
+        raise HTTPException(status_code=403, detail=PASSWORD_CHANGE_REQUIRED)
     if via == "cookie" and request.method in WRITE_METHODS:
         refused = (
             foreign_origin(
@@ -272,6 +291,53 @@ async def authenticate_before_body(request: Request, role: Role | None, *, now: 
     principal, _ = _admit(request, services, found, via, check_origin=not now)
     if role is not None and Role.parse(principal.user.role) < role:
         raise HTTPException(status_code=403, detail=f"this needs the {role.label} role or higher")
+
+
+class WebSocketRefusedError(Exception):
+    """A WebSocket login refused: close with ``code`` (4401 no or expired login, 4403 a
+    foreign origin or a password that must be changed first) and ``reason``."""
+
+    def __init__(self, code: int, reason: str) -> None:
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+async def websocket_principal(websocket: WebSocket) -> Principal:
+    """The caller of a WebSocket (``/api/v1/stream``): a bearer token in ``Authorization``, or
+    the session cookie with an ``Origin`` that is the server's own (or allowed). Raises
+    :class:`WebSocketRefusedError`. Called before the accept and again while connected."""
+    services: AppServices = websocket.app.state.services
+    header = websocket.headers.get("authorization", "")
+    scheme, _, value = header.partition(" ")
+    bearer = value.strip() if scheme.lower() == "bearer" and value.strip() else None
+    cookie = websocket.cookies.get(SESSION_COOKIE)
+    if bearer is None and cookie:
+        if websocket.headers.get("origin") is None:
+            raise WebSocketRefusedError(
+                4403,
+                "the session cookie needs an Origin header (this server's own); scripts: use "
+                "a bearer token",
+            )
+        refused = foreign_origin(
+            websocket.headers,
+            websocket.scope.get("scheme", "ws"),
+            services.settings.allowed_origins,
+        )
+        if refused is not None:
+            raise WebSocketRefusedError(4403, refused[:120])
+    try:
+        token, via = _token(bearer, cookie)
+        key = services.keys.token_hash(token)
+        found = services.auth_cache.get(key)
+        if found is None:
+            found = await run_in_threadpool(_look_up, services, token, key)
+        auth, user = _valid_login(services, found, via)
+    except HTTPException as exc:
+        raise WebSocketRefusedError(4401, str(exc.detail)[:120]) from None
+    if user.must_change_password:
+        raise WebSocketRefusedError(4403, PASSWORD_CHANGE_REQUIRED)
+    return Principal(user=user, auth_id=auth.id, via=via, token_hash=auth.token_hash)
 
 
 CurrentPrincipal = Annotated[Principal, Depends(get_principal)]

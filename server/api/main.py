@@ -24,6 +24,7 @@ from server.api.routes import (
     protocols,
     sessions,
     status,
+    stream,
     trials,
     users,
 )
@@ -46,5 +47,6 @@ api_routers: tuple[APIRouter, ...] = tuple(
         protocols,
         audit,
         users,
+        stream,
     )
 )
