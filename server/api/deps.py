@@ -64,9 +64,15 @@ SESSION_COOKIE = "limpact_session"
 CSRF_HEADER = "X-CSRF-Token"
 WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 _TOUCH_EVERY_S = 60.0
-#: What an account whose password must be changed may still reach (its login passes).
+#: What an account whose password must be changed may still reach (its login passes): me,
+#: the change, the logout, and the e-stop, which is never refused to a logged-in user.
 PASSWORD_CHANGE_PATHS = frozenset(
-    {"/api/v1/auth/me", "/api/v1/auth/me/password", "/api/v1/auth/logout"}
+    {
+        "/api/v1/auth/me",
+        "/api/v1/auth/me/password",
+        "/api/v1/auth/logout",
+        "/api/v1/status/estop",
+    }
 )
 PASSWORD_CHANGE_REQUIRED = "password change required: POST /api/v1/auth/me/password first"
 

@@ -722,7 +722,7 @@ export interface paths {
         /** List users */
         get: operations["list_users_api_v1_users_get"];
         put?: never;
-        /** Create a user */
+        /** Create a user (who must change the password at the first login) */
         post: operations["create_user_api_v1_users_post"];
         delete?: never;
         options?: never;
@@ -1487,6 +1487,11 @@ export interface components {
             expires_at: string;
             /** Idle Timeout S */
             idle_timeout_s: number;
+            /**
+             * Must Change Password
+             * @description the user's password is a one-time one: change it first (POST /api/v1/auth/me/password); other routes answer 403 until then
+             */
+            must_change_password: boolean;
         };
         /**
          * Message
@@ -2364,6 +2369,11 @@ export interface components {
             role: "viewer" | "operator" | "clinician" | "admin";
             /** Is Active */
             is_active: boolean;
+            /**
+             * Must Change Password
+             * @description the password is a one-time one: every route but POST /api/v1/auth/me/password (and me, logout) answers 403 until it is changed
+             */
+            must_change_password: boolean;
             /**
              * Created At
              * Format: date-time
