@@ -650,6 +650,14 @@ class StreamHub:
                     with self._lock:
                         if not self._clients:
                             self._thread = None
+                            if self.reads:
+                                logger.info(
+                                    "stream hub idle (no clients): %d reads, read and encode "
+                                    "%.0f us each on average, %d frame bodies built",
+                                    self.reads,
+                                    1e6 * self.read_seconds / self.reads,
+                                    self.frames_built,
+                                )
                             return
                     continue
                 now = time.monotonic()

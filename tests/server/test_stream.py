@@ -318,3 +318,28 @@ def test_example_script_reports_rate_and_latency(live: Live, tmp_path: Path) -> 
     assert float(figures["latency_p99_ms"]) >= float(figures["latency_median_ms"])
     assert re.search(r"rate \d+ samples/s", out.stdout)
     assert math.isfinite(float(figures["latency_p99_ms"]))
+
+
+def test_estop_shows_in_the_state_at_once_with_its_sentence(live: Live) -> None:
+    with live.connect() as ws:
+        hello_of(ws)
+        collect(ws, 0.3)
+        pressed = time.monotonic()
+        r = live.srv.api().post("/status/estop")
+        assert r.status_code in (200, 202), r.text
+        seen: dict[str, Any] | None = None
+        while time.monotonic() - pressed < 5 and seen is None:
+            _, texts = collect(ws, 0.1)
+            for m in texts:
+                if m["type"] == "state" and m["faults"]:
+                    seen = m
+                    break
+        took = time.monotonic() - pressed
+        live.srv.reset_fault_if_latched()
+    assert seen is not None
+    print(f"\nstate after the e-stop ({took * 1e3:.0f} ms): {json.dumps(seen)}")
+    assert seen["estop_active"] is True and seen["latched_fault"] is True
+    assert seen["state"] == "ESTOP"
+    f = next(x for x in seen["faults"] if x["name"] == "ESTOP")
+    assert f["text"].startswith("e-stop pressed") and "controller time" in f["text"]
+    assert f["t_s"] is not None and f["t_s"] > 0
