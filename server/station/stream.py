@@ -650,14 +650,7 @@ class StreamHub:
                     with self._lock:
                         if not self._clients:
                             self._thread = None
-                            if self.reads:
-                                logger.info(
-                                    "stream hub idle (no clients): %d reads, read and encode "
-                                    "%.0f us each on average, %d frame bodies built",
-                                    self.reads,
-                                    1e6 * self.read_seconds / self.reads,
-                                    self.frames_built,
-                                )
+                            self._log_idle()
                             return
                     continue
                 now = time.monotonic()
@@ -724,6 +717,16 @@ class StreamHub:
         finally:
             if link is not None:
                 self._detach(link)
+
+    def _log_idle(self) -> None:
+        if self.reads:
+            logger.info(
+                "stream hub idle (no clients); since the start: %d reads, read and encode "
+                "%.0f us each on average, %d frame bodies built",
+                self.reads,
+                1e6 * self.read_seconds / self.reads,
+                self.frames_built,
+            )
 
     def _try_attach(self) -> LinkClient | None:
         try:
