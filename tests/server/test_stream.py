@@ -27,7 +27,7 @@ from websockets.sync.client import connect
 from websockets.sync.connection import Connection
 
 from server.station.stream import FLAG_DECIMATED, QUEUE_FRAMES, decode_frame
-from tests.server.live import ROOT, LiveServer
+from tests.server.live import ROOT, LiveServer, prbs_protocol
 
 STATE_KEYS = {
     "type", "seq", "server_time_unix_s", "connected", "alive", "controller_heartbeat_age_s",
@@ -318,6 +318,38 @@ def test_example_script_reports_rate_and_latency(live: Live, tmp_path: Path) -> 
     assert float(figures["latency_p99_ms"]) >= float(figures["latency_median_ms"])
     assert re.search(r"rate \d+ samples/s", out.stdout)
     assert math.isfinite(float(figures["latency_p99_ms"]))
+
+
+def test_a_running_trial_shows_its_progress_block_and_limits(live: Live) -> None:
+    srv = live.srv
+    sid = srv.ready_session("STREAM-1")
+    protocol = srv.post("/protocols", json=prbs_protocol("stream", 8.0))
+    trial = srv.post(f"/sessions/{sid}/trials", json={"protocol_id": protocol["id"]})
+    seen: list[dict[str, Any]] = []
+    try:
+        with live.connect() as ws:
+            hello_of(ws)
+            end = time.monotonic() + 20
+            while time.monotonic() < end and len(seen) < 10:
+                _, texts = collect(ws, 0.2)
+                seen += [m for m in texts if m["type"] == "state" and m["trial"]]
+    finally:
+        srv.api().post(f"/trials/{trial['id']}/abort", json={"reason": "the stream test is done"})
+    assert len(seen) >= 10, "no state with the running trial"
+    s = seen[-1]
+    print(f"\nstate during a trial: {json.dumps(s)}")
+    assert s["trial"]["id"] == trial["id"] and s["state"] == "RUNNING"
+    pct = [m["trial"]["progress_pct"] for m in seen]
+    assert 0 <= pct[0] <= pct[-1] <= 100 and pct[-1] > pct[0]
+    assert s["trial"]["time_left_s"] > 0
+    assert s["trial"]["block"] in (None, 1)  # one block
+    lim = s["limits"]
+    assert lim is not None and all(
+        len(lim[k]) == 4 for k in ("q_min_deg", "q_max_deg", "tau_max_nm")
+    )
+    assert all(lo < hi for lo, hi in zip(lim["q_min_deg"], lim["q_max_deg"], strict=True))
+    assert all(0 < t <= 36 for t in lim["tau_max_nm"])
+    srv.reset_fault_if_latched()
 
 
 def test_estop_shows_in_the_state_at_once_with_its_sentence(live: Live) -> None:
