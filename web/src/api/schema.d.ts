@@ -403,6 +403,57 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/trials": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /** Trials of every session, newest first (finished ones unless a status is given) */
+        get: operations["list_all_trials_api_v1_trials_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/trials/{trial_id}/signals": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /** Recorded signals of a finished trial, min/max-decimated to max_points per channel */
+        get: operations["trial_signals_api_v1_trials__trial_id__signals_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/trials/{trial_id}/analysis": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /** Frequency response (PRBS, multisine) or tracking errors of a finished trial */
+        get: operations["trial_analysis_api_v1_trials__trial_id__analysis_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/checklists/templates": {
         parameters: {
             query?: never;
@@ -1412,6 +1463,78 @@ export interface components {
             count: number;
         };
         /**
+         * FrequencyResponsePublic
+         * @description The estimated torque frequency response of one joint in one block (Fig. 12).
+         */
+        FrequencyResponsePublic: {
+            /** Joint */
+            joint: string;
+            /** Block Index */
+            block_index: number;
+            /** Label */
+            label: string;
+            /**
+             * Signal
+             * @description the block kind: torque_prbs or torque_multisine
+             */
+            signal: string;
+            /** Amplitude Nm */
+            amplitude_nm: number;
+            /** Input Channel */
+            input_channel: string;
+            /** Output Channel */
+            output_channel: string;
+            /**
+             * Method
+             * @description periodic: one segment per whole period, averaged; welch: Hann segments
+             * @enum {string}
+             */
+            method: "periodic" | "welch";
+            /**
+             * Segments
+             * @description segments (periods) averaged
+             */
+            segments: number;
+            /**
+             * Lines
+             * @description excited frequency lines before the logarithmic smoothing
+             */
+            lines: number;
+            /**
+             * Band Hz
+             * @description lowest and highest excited line, Hz
+             */
+            band_hz: number[];
+            /** Freqs Hz */
+            freqs_hz: number[];
+            /** Gain Db */
+            gain_db: number[];
+            /** Phase Deg */
+            phase_deg: number[];
+            /** Coherence */
+            coherence: number[];
+            /**
+             * Bandwidth 3Db Hz
+             * @description null: the gain never falls 3 dB
+             */
+            bandwidth_3db_hz: number | null;
+            /**
+             * Bandwidth 90Deg Hz
+             * @description null: the phase never reaches -90 deg
+             */
+            bandwidth_90deg_hz: number | null;
+            /**
+             * Low Frequency Gain Db
+             * @description mean gain of the lowest excited lines (3 to 10 of them), dB
+             */
+            low_frequency_gain_db: number;
+            /**
+             * Mean Coherence
+             * @description mean coherence over the excited lines
+             */
+            mean_coherence: number;
+        };
+        /**
          * HTTPValidationError
          * @description The body of every 422: one item per problem, at most 100 (a last item says how many
          *     more were left out).
@@ -1987,6 +2110,16 @@ export interface components {
             count: number;
         };
         /**
+         * SignalChannel
+         * @description One channel's values (aligned with ``t_s``) and unit; null where not a number.
+         */
+        SignalChannel: {
+            /** Unit */
+            unit: string;
+            /** Values */
+            values: (number | null)[];
+        };
+        /**
          * StatusPublic
          * @description ``GET /api/v1/status``.
          */
@@ -2191,6 +2324,31 @@ export interface components {
             scope: string;
         };
         /**
+         * TrackingJointPublic
+         * @description Reference against measured angle of one joint over the played program (Fig. 13).
+         */
+        TrackingJointPublic: {
+            /** Joint */
+            joint: string;
+            /**
+             * Perturbed
+             * @description a block of the protocol moves this joint
+             */
+            perturbed: boolean;
+            /** Reference Channel */
+            reference_channel: string;
+            /** Measured Channel */
+            measured_channel: string;
+            /** Samples */
+            samples: number;
+            /** Rms Error Rad */
+            rms_error_rad: number;
+            /** Max Error Rad */
+            max_error_rad: number;
+            /** Max Error At S */
+            max_error_at_s: number;
+        };
+        /**
          * TrialAbort
          * @description Why the operator stops the trial (stored with it).
          * @example {
@@ -2203,6 +2361,73 @@ export interface components {
              * @default stopped by the operator
              */
             reason: string;
+        };
+        /**
+         * TrialAnalysisPublic
+         * @description What a finished trial's recording shows, by the protocol's kind.
+         * @example {
+         *       "cached": false,
+         *       "computed_in_s": 0.08,
+         *       "frequency_responses": [],
+         *       "kind": "tracking",
+         *       "notes": [],
+         *       "program_offset_s": 0.004,
+         *       "protocol_kind": "position",
+         *       "samples_played": 8100,
+         *       "tracking": [
+         *         {
+         *           "joint": "q4",
+         *           "max_error_at_s": 3.412,
+         *           "max_error_rad": 0.0121,
+         *           "measured_channel": "q_q4",
+         *           "perturbed": true,
+         *           "reference_channel": "ref_q_q4",
+         *           "rms_error_rad": 0.0042,
+         *           "samples": 8100
+         *         }
+         *       ],
+         *       "trial_id": "3f0c8f8e-2d7a-4c11-9a55-0b6f1c2d3e4f"
+         *     }
+         */
+        TrialAnalysisPublic: {
+            /** Trial Id */
+            trial_id: string;
+            /**
+             * Protocol Kind
+             * @description torque or position
+             */
+            protocol_kind: string;
+            /**
+             * Kind
+             * @enum {string}
+             */
+            kind: "frequency_response" | "tracking" | "none";
+            /** Program Offset S */
+            program_offset_s: number | null;
+            /**
+             * Samples Played
+             * @description program samples found in the recording
+             */
+            samples_played: number;
+            /** Frequency Responses */
+            frequency_responses: components["schemas"]["FrequencyResponsePublic"][];
+            /** Tracking */
+            tracking: components["schemas"]["TrackingJointPublic"][];
+            /**
+             * Notes
+             * @description what could not be analysed, and why
+             */
+            notes: string[];
+            /**
+             * Computed In S
+             * @description time the analysis took when it was computed
+             */
+            computed_in_s: number;
+            /**
+             * Cached
+             * @description answered from the cache of analyses
+             */
+            cached: boolean;
         };
         /**
          * TrialCreate
@@ -2311,6 +2536,90 @@ export interface components {
             events: {
                 [key: string]: unknown;
             }[];
+        };
+        /**
+         * TrialSignals
+         * @description Recorded channels in a time window, min/max-decimated when it holds more samples than
+         *     ``max_points``: each bucket gives its minimum and maximum, in the order they occurred, at its
+         *     first and last sample time.
+         * @example {
+         *       "channels": {
+         *         "q_q4": {
+         *           "unit": "rad",
+         *           "values": [
+         *             1.2,
+         *             1.200004,
+         *             1.200011
+         *           ]
+         *         },
+         *         "tau_meas_q4": {
+         *           "unit": "N m",
+         *           "values": [
+         *             0.01,
+         *             0.52,
+         *             1.1
+         *           ]
+         *         }
+         *       },
+         *       "decimated": false,
+         *       "duration_s": 6.199,
+         *       "program_offset_s": 0.004,
+         *       "rows_recording": 6200,
+         *       "rows_total": 3,
+         *       "t0_s": 0,
+         *       "t1_s": 0.002,
+         *       "t_s": [
+         *         0,
+         *         0.001,
+         *         0.002
+         *       ]
+         *     }
+         */
+        TrialSignals: {
+            /**
+             * T S
+             * @description time of each point, s from the recording's start
+             */
+            t_s: number[];
+            /** Channels */
+            channels: {
+                [key: string]: components["schemas"]["SignalChannel"];
+            };
+            /**
+             * Decimated
+             * @description false: every recorded sample of the window is here
+             */
+            decimated: boolean;
+            /**
+             * Rows Total
+             * @description recorded samples in the window
+             */
+            rows_total: number;
+            /**
+             * Rows Recording
+             * @description samples in the whole recording
+             */
+            rows_recording: number;
+            /**
+             * Duration S
+             * @description time of the recording's last sample
+             */
+            duration_s: number;
+            /**
+             * T0 S
+             * @description time of the window's first sample
+             */
+            t0_s: number;
+            /**
+             * T1 S
+             * @description time of the window's last sample
+             */
+            t1_s: number;
+            /**
+             * Program Offset S
+             * @description time of the program's first sample; null if none was recorded
+             */
+            program_offset_s: number | null;
         };
         /**
          * TrialsPublic
@@ -5007,6 +5316,254 @@ export interface operations {
                 };
             };
             /** @description An unknown patient code, or a bad request */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description The database is busy, or the controller is not connected */
+            503: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description A disk is full (the data or the recordings disk): nothing was stored */
+            507: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+        };
+    };
+    list_all_trials_api_v1_trials_get: {
+        parameters: {
+            query?: {
+                /** @description only these statuses */
+                status?: ("starting" | "running" | "completed" | "aborted" | "tripped" | "failed" | "interrupted")[] | null;
+                skip?: number;
+                limit?: number;
+            };
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["TrialsPublic"];
+                };
+            };
+            /** @description Not logged in, or the session or token has expired */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The role is too low, or a cookie request lacks the CSRF token or comes from another origin */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description Validation Error: every problem, with its field path */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description The database is busy, or the controller is not connected */
+            503: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description A disk is full (the data or the recordings disk): nothing was stored */
+            507: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+        };
+    };
+    trial_signals_api_v1_trials__trial_id__signals_get: {
+        parameters: {
+            query?: {
+                /** @description comma-separated channels (tau_meas_q4) or groups (q = q_q1..q_q4); default: by the protocol kind */
+                channels?: string | null;
+                /** @description window start, s (default 0) */
+                t0_s?: number | null;
+                /** @description window end, s (default: the end) */
+                t1_s?: number | null;
+                max_points?: number;
+            };
+            header?: never;
+            path: {
+                trial_id: string;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["TrialSignals"];
+                };
+            };
+            /** @description Not logged in, or the session or token has expired */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The role is too low, or a cookie request lacks the CSRF token or comes from another origin */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description No such object (or not reachable this way) */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The request conflicts with the current state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description An unknown channel, or a window outside the recording (the allowed ones) */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description The database is busy, or the controller is not connected */
+            503: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description A disk is full (the data or the recordings disk): nothing was stored */
+            507: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+        };
+    };
+    trial_analysis_api_v1_trials__trial_id__analysis_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                trial_id: string;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["TrialAnalysisPublic"];
+                };
+            };
+            /** @description Not logged in, or the session or token has expired */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The role is too low, or a cookie request lacks the CSRF token or comes from another origin */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description No such object (or not reachable this way) */
+            404: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The request conflicts with the current state */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description Validation Error: every problem, with its field path */
             422: {
                 headers: {
                     [name: string]: unknown;

@@ -33,6 +33,8 @@
     bands?: { value: number; color: string; label?: string }[];
     /** Called after every draw (the telemetry benchmark measures latency here). */
     ondraw?: () => void;
+    /** Called when the x scale changes (a drag-zoom, a reset, new data): its new range. */
+    onzoom?: (x0: number, x1: number) => void;
   }
 
   let {
@@ -48,6 +50,7 @@
     plainX = true,
     bands = [],
     ondraw,
+    onzoom,
   }: Props = $props();
 
   let host: HTMLDivElement;
@@ -86,6 +89,12 @@
         })),
       ],
       hooks: {
+        setScale: [
+          (u: uPlot, key: string) => {
+            const x = u.scales.x;
+            if (key === "x" && x.min != null && x.max != null) onzoom?.(x.min, x.max);
+          },
+        ],
         draw: [
           (u: uPlot) => {
             if (bands.length > 0) {

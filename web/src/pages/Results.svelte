@@ -1,6 +1,17 @@
 <script lang="ts">
-  // Results page (to be built).
+  // Results: the finished trials (#/results) and one trial's results (#/results/<trial id>):
+  // its recorded signals, its frequency response or tracking errors, and its 3D replay.
+  import { route } from "../lib/router.svelte";
+  import TrialList from "./results/TrialList.svelte";
+  import TrialResults from "./results/TrialResults.svelte";
+
+  const trialId = $derived(route.parts[1] ?? null);
 </script>
 
-<h1>Results</h1>
-<p>This page is not built yet.</p>
+{#if trialId === null}
+  <TrialList />
+{:else}
+  {#key trialId}
+    <TrialResults {trialId} />
+  {/key}
+{/if}
