@@ -167,13 +167,36 @@ def test_a_trial_without_its_recording_is_a_conflict_saying_why(recorded: Record
             recording_complete=False,
         )
         s.add(row)
-        s.commit()
+        s.flush()
         tid = row.id
+        broken = Trial(
+            **{
+                c: getattr(row, c)
+                for c in ("session_id", "protocol_id", "started_by", "seed", "mode", "limits")
+            },
+            run=100,
+            status="interrupted",
+            reason="server stopped",
+            faults=[],
+            events=[],
+            n_samples=100,
+            recording_path="recordings/garbage.arrows",
+            recording_complete=False,
+            samples_recorded=10,
+        )
+        s.add(broken)
+        s.commit()
+        bid = broken.id
+    garbage = Path(api.services.settings.data_dir) / "recordings" / "garbage.arrows"
+    garbage.write_bytes(b"not an arrow stream")
     for what in ("signals", "analysis"):
         r = recorded.get(f"/trials/{tid}/{what}")
         assert r.status_code == 409, r.text
         assert "has no recording" in r.json()["detail"]
         assert "the controller refused the program" in r.json()["detail"]
+        r = recorded.get(f"/trials/{bid}/{what}")
+        assert r.status_code == 409, r.text
+        assert "cannot be read" in r.json()["detail"]
 
 
 def test_the_prbs_frequency_response_shows_a_torque_loop_that_tracks(recorded: Recorded) -> None:

@@ -46,12 +46,12 @@ def _recording(services: ServicesDep, t: Trial) -> Path:
             f"the recording of trial {t.id} ({t.status}: {t.reason}) is not on this server's "
             f"disk ({t.recording_path})"
         )
-    if not t.samples_recorded:
-        raise ConflictError(
-            f"trial {t.id} ({t.status}: {t.reason}) recorded no samples"
-            if t.samples_recorded == 0
-            else f"trial {t.id} ({t.status}: {t.reason}): its recording holds no samples"
-        )
+    try:
+        rec = analysis.cached_recording(path)
+    except ValueError as exc:  # not a readable recording
+        raise ConflictError(f"the recording of trial {t.id} cannot be read: {exc}") from None
+    if rec.n_samples == 0:
+        raise ConflictError(f"trial {t.id} ({t.status}: {t.reason}) recorded no samples")
     return path
 
 
@@ -108,9 +108,8 @@ def trial_signals(
     path = _recording(services, t)
     names = [c.strip() for c in (channels or "").split(",") if c.strip()]
     try:
-        rec = analysis.cached_recording(path)
         got = analysis.signals(
-            rec,
+            analysis.cached_recording(path),
             channels=names,
             mode=t.mode,
             n_program=t.n_samples,
