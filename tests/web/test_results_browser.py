@@ -20,18 +20,40 @@ from tests.web.test_smoke_browser import login
 SHOTS = Path("/tmp/shots-fc")
 
 
+def _recover(console: Console) -> None:
+    """After a trip: reset the fault, bring the arm back into range (unpowered after the trip,
+    the shoulder may have sunk below it), wait until the station is ready again."""
+    server = console.server
+    with contextlib.suppress(AssertionError, TimeoutError):
+        server.reset_fault_if_latched()
+    with contextlib.suppress(AssertionError, TimeoutError):
+        server.return_to_range()
+    with contextlib.suppress(TimeoutError):
+        wait_for(
+            lambda: (s := server.status())["safety_state"] in ("OFF", "IDLE") and not s["faults"],
+            10.0,
+            "the station ready again",
+        )
+
+
 def _run(console: Console, code: str, protocol: dict[str, Any]) -> dict[str, str]:
     """Run ``protocol`` in a new session to its end; the trial's id and run. A trial the safety
-    layer trips on the loaded, shared machine (a late tick of the not-real-time simulator) is run
-    again after a fault reset (and a return into range), at most twice; every trip is named if
-    all three do."""
+    layer trips on the loaded, shared machine (a late tick of the not-real-time simulator:
+    OVERRUN_STREAK) is run again after :func:`_recover`, at most three times; every trip is
+    named if all four fail."""
     server = console.server
     client = server.api()
     sid = server.ready_session(code)
     pid = server.post("/protocols", json=protocol)["id"]
     trips: list[str] = []
-    for _ in range(3):
-        tid = str(server.post(f"/sessions/{sid}/trials", json={"protocol_id": pid})["id"])
+    for attempt in range(4):
+        if attempt:
+            _recover(console)
+        r = client.post(f"/sessions/{sid}/trials", json={"protocol_id": pid})
+        if r.status_code != 201:
+            trips.append(f"start refused: {r.status_code} {r.text[:300]}")
+            continue
+        tid = str(r.json()["id"])
 
         def ended(tid: str = tid) -> bool:
             return client.get(f"/trials/{tid}").json()["status"] not in ("starting", "running")
@@ -41,10 +63,6 @@ def _run(console: Console, code: str, protocol: dict[str, Any]) -> dict[str, str
         if t["status"] == "completed":
             return {"id": tid, "run": str(t["run"])}
         trips.append(f"{t['status']}: {t['reason']} {t['faults']}")
-        server.reset_fault_if_latched()
-        # unpowered after the trip, the shoulder may have sunk below its range: bring it back
-        with contextlib.suppress(AssertionError, TimeoutError):
-            server.return_to_range()
     raise AssertionError(f"no run of {protocol['name']!r} completed: {trips}")
 
 
@@ -133,6 +151,14 @@ def test_a_prbs_trial_shows_its_bode_diagram_and_zooms_at_full_resolution(
     page.get_by_role("img", name="Torque q4").screenshot(path=str(SHOTS / "zoomed.png"))
     page.get_by_role("button", name="Show the whole trial").click()
     expect(status).to_contain_text("Whole trial")
+    # by keyboard: a typed window
+    page.get_by_label("From (s)").fill("2")
+    page.get_by_label("To (s)").fill("2.5")
+    with page.expect_response(lambda r: "/signals" in r.url and "t0_s=2" in r.url) as got:
+        page.get_by_label("To (s)").press("Enter")
+    body = got.value.json()
+    assert not body["decimated"] and body["rows_total"] == 501
+    expect(status).to_contain_text("Window 2.000–2.500 s at full resolution")
     assert errors == [], errors
 
 

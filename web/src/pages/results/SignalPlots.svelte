@@ -27,6 +27,8 @@
   let error = $state<string | null>(null);
   let loading = $state(false);
   let zoomed = $state(false);
+  let fromS = $state(0);
+  let toS = $state(0);
   let request = 0;
 
   async function load(window: [number, number] | null): Promise<void> {
@@ -52,6 +54,14 @@
     error = null;
     signals = data;
     zoomed = window !== null;
+    fromS = Number(data.t0_s.toFixed(3));
+    toS = Number(data.t1_s.toFixed(3));
+  }
+
+  /** The window typed in (the keyboard's way to zoom). */
+  function showTyped(event: SubmitEvent): void {
+    event.preventDefault();
+    void load([fromS, toS]);
   }
 
   $effect(() => {
@@ -125,6 +135,17 @@
   </p>
   <button type="button" onclick={() => void load(null)} disabled={!zoomed || loading}>Show the whole trial</button>
 </div>
+<form class="typed" onsubmit={showTyped}>
+  <div>
+    <label for="signals-from">From (s)</label>
+    <input id="signals-from" type="number" step="0.001" min="0" bind:value={fromS} />
+  </div>
+  <div>
+    <label for="signals-to">To (s)</label>
+    <input id="signals-to" type="number" step="0.001" min="0" bind:value={toS} />
+  </div>
+  <button type="submit" disabled={loading}>Show this window</button>
+</form>
 {#if error !== null}
   <p role="alert" class="field-error">Could not load the signals: {error}</p>
 {/if}
@@ -138,5 +159,7 @@
 
 <style>
   .toolbar { display: flex; gap: 1rem; align-items: center; justify-content: space-between; flex-wrap: wrap; }
+  .typed { display: flex; gap: 0.75rem; align-items: flex-end; margin: 0 0 0.5rem; }
+  .typed input { width: 8rem; }
   .window { margin: 0.3rem 0; color: var(--muted); font-size: 0.92rem; }
 </style>
