@@ -120,14 +120,16 @@ def set_password(
     password: str,
 ) -> None:
     """Set a new password and end the user's sessions (audited as ``user.password``). A user
-    who sets their own password (``actor`` is ``user``) no longer must change it."""
+    who sets their own password (``actor`` is ``user``) no longer must change it; one an admin
+    set for them through the API is a one-time password they must change at their next login
+    (``limpact user passwd``, with no actor, leaves the flag as it is)."""
     try:
         check_password_policy(password)
     except ValueError as exc:
         raise InvalidError(("body", "password"), str(exc)) from None
     user.password_hash = passwords.hash(password)
-    if actor is not None and actor.id == user.id:
-        user.must_change_password = False
+    if actor is not None:
+        user.must_change_password = actor.id != user.id
     user.updated_at = utcnow()
     now = utcnow()
     for auth in session.execute(

@@ -95,6 +95,28 @@ def test_an_admin_changing_someone_elses_password_does_not_clear_the_flag(api: A
     assert r.status_code == 200 and r.json()["must_change_password"] is True
 
 
+def test_a_password_an_admin_resets_is_a_one_time_password(api: Api) -> None:
+    made = _created_by_admin(api, "resetme")
+    r = api.client.post("/api/v1/auth/login", json={"username": "resetme", "password": PASSWORD})
+    csrf = {"X-CSRF-Token": r.json()["csrf_token"]}
+    changed = api.client.post(
+        "/api/v1/auth/me/password",
+        json={"current_password": PASSWORD, "new_password": NEW_PASSWORD},
+        headers=csrf,
+    )
+    assert changed.status_code == 204
+    # the user chose their own: the flag is gone ...
+    me = api.client.get(f"/api/v1/users/{made['id']}", headers=api.as_role("admin"))
+    assert me.json()["must_change_password"] is False
+    # ... until an admin resets it (the user forgot it): then it is one-time again
+    reset = api.client.patch(
+        f"/api/v1/users/{made['id']}",
+        json={"password": "reset-by-admin-42"},
+        headers=api.as_role("admin"),
+    )
+    assert reset.status_code == 200 and reset.json()["must_change_password"] is True
+
+
 def test_the_bootstrapped_admin_must_change_but_a_cli_account_need_not(
     tmp_path: Path, api: Api
 ) -> None:
