@@ -3,6 +3,7 @@
   // navigation, and the page the hash names.
   import { onMount } from "svelte";
   import Banner from "./lib/Banner.svelte";
+  import SessionExpiry from "./lib/ui/SessionExpiry.svelte";
   import { route } from "./lib/router.svelte";
   import { session } from "./lib/session.svelte";
   import Login from "./pages/Login.svelte";
@@ -40,6 +41,7 @@
   <Login />
 {:else}
   <Banner />
+  <SessionExpiry />
   <div class="shell">
     <nav aria-label="Main">
       <ul>
