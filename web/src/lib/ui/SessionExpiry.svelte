@@ -23,7 +23,6 @@
 
 {#if left !== null && left <= WARN_BEFORE_S}
   <div class="expiry" role="status" aria-live="polite">
-    <span aria-hidden="true">⏱</span>
     <strong>Your session ends in {formatRemaining(left)}.</strong>
     Save your work; you will need to log in again.
     <button type="button" onclick={keep}>Stay logged in</button>

@@ -116,6 +116,45 @@
     await reload();
   }
 
+  // The arm sank outside the patient's range while unpowered: neither power-on nor a start is
+  // granted until the controller slews it back (operator; audited; watch the patient).
+  const needsReturn = $derived((refusal ?? "").includes("return_to_range"));
+  let returning = $state(false);
+  let returnMessage = $state<string | null>(null);
+  let returnReason = $state("the arm sank outside the patient's range while unpowered");
+
+  async function returnToRange(): Promise<void> {
+    returning = true;
+    returnMessage = null;
+    const { data, error: err } = await api.POST("/api/v1/status/return-to-range", {
+      body: { reason: returnReason.trim() || "the arm sank outside the patient's range" },
+    });
+    if (data === undefined || !data.accepted) {
+      returning = false;
+      returnMessage = `Refused: ${data ? data.reason : errorText(err)}`;
+      return;
+    }
+    // Wait (up to 25 s) until the station holds in IDLE (the return's slew is over: mode
+    // "hold"), then the start may be tried again.
+    let holds = false;
+    let state: string | null | undefined = null;
+    for (let i = 0; i < 100 && !holds; i++) {
+      await new Promise((r) => setTimeout(r, 250));
+      const { data: status } = await api.GET("/api/v1/status");
+      state = status?.controller.safety_state;
+      holds = state === "IDLE" && status?.controller.mode === "hold";
+    }
+    await refreshReadiness();
+    returning = false;
+    if (holds) {
+      refusal = null;
+      phase = "idle";
+      returnMessage = "The arm is back inside the patient's range: start the trial again.";
+    } else {
+      returnMessage = `The return has not ended holding in IDLE (station: ${state ?? "unknown"}).`;
+    }
+  }
+
   async function abort(): Promise<void> {
     if (trialId === null) return;
     const { error: err, response } = await api.POST("/api/v1/trials/{trial_id}/abort", {
@@ -184,6 +223,15 @@
       {/each}
     </ol>
     {#if refusal}<p role="alert" class="field-error refusal">The start was refused: {refusal}</p>{/if}
+    {#if needsReturn || returning}
+      <div class="return">
+        <label for="return-reason">Why the arm is brought back (audited)</label>
+        <input id="return-reason" bind:value={returnReason} />
+        <button type="button" onclick={returnToRange} disabled={returning || !session.can("operator")}>{returning ? "Bringing the arm back…" : "Bring the arm back into range"}</button>
+        <p class="reason">The controller powers on and slews the joints outside the range back at 0.1 rad/s. Watch the patient; the e-stop stops it.</p>
+      </div>
+    {/if}
+    {#if returnMessage}<p role="status" class="facts">{returnMessage}</p>{/if}
 
     <p class="actions">
       <button class="primary" type="button" onclick={start}
@@ -259,6 +307,8 @@
   .reason { color: var(--muted); font-size: 0.9rem; }
   progress { width: 100%; height: 1.4rem; }
   .facts { margin: 0.2rem 0; font-variant-numeric: tabular-nums; }
+  .return { border: 1px solid var(--alarm-medium); border-radius: 4px; padding: 0.4rem 0.6rem; margin: 0.4rem 0; }
+  .return input { width: 100%; margin-bottom: 0.4rem; }
   .abort { display: flex; gap: 0.5rem; align-items: end; flex-wrap: wrap; }
   .abort label { width: 100%; }
   .abort input { flex: 1; }
