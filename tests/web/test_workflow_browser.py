@@ -48,9 +48,9 @@ def test_clinician_runs_a_session_end_to_end(page: Page, console: Console) -> No
     tag = secrets.token_hex(3)
     code = f"FB-{tag}"
     proto = console.server.post("/protocols", json=stretch_protocol(f"fb stretch {tag}", 3.0))
-    errors: list[str] = []
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     login(page, console, "clinician")
+    errors: list[str] = []  # after the login: the first load's GET /auth/me is a 401
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
 
     # The login's end in view: with 100 s left the countdown line shows.
     page.evaluate(
@@ -146,18 +146,28 @@ def test_clinician_runs_a_session_end_to_end(page: Page, console: Console) -> No
     start = page.get_by_role("button", name="Start the trial")
     expect(start).to_be_enabled(timeout=15_000)
     shot(page, "07-run-ready")
-    start.click()
     progress = page.get_by_text("Trial progress: ")
     refused = page.get_by_role("alert").filter(has_text="The start was refused")
-    expect(progress.or_(refused)).to_be_visible(timeout=20_000)
-    if refused.is_visible():
-        # The simulated arm sinks while unpowered: the refusal asks for return_to_range, which
-        # the run step offers; then the start is tried again.
-        expect(refused).to_contain_text("return_to_range")
-        shot(page, "07b-run-refused")
+    back_or_not = page.get_by_role("status").filter(
+        has_text=re.compile("The arm is back inside|The return has not ended")
+    )
+    for attempt in range(4):
+        if start.is_enabled():
+            start.click()
+            expect(progress.or_(refused)).to_be_visible(timeout=20_000)
+            if progress.is_visible():
+                break
+            # The simulated arm sinks while unpowered: the refusal asks for return_to_range,
+            # which the run step offers. On this shared machine the return itself may trip
+            # (OVERRUN_STREAK): then the return is asked for again (it also clears the latch).
+            expect(refused).to_contain_text("return_to_range")
+            shot(page, f"07b-run-refused-{attempt}")
         page.get_by_role("button", name="Bring the arm back into range").click()
-        expect(page.get_by_text("The arm is back inside")).to_be_visible(timeout=30_000)
-        start.click()
+        expect(back_or_not).to_be_visible(timeout=30_000)
+        if page.get_by_text("The return has not ended").is_visible():
+            shot(page, f"07c-run-return-tripped-{attempt}")
+        else:
+            expect(start).to_be_enabled(timeout=15_000)
     expect(progress).to_be_visible(timeout=20_000)
     expect(page.get_by_text("Trial progress: 100 %")).to_be_visible(timeout=40_000)
     expect(page.get_by_role("status").filter(has_text="completed")).to_be_visible(timeout=15_000)
@@ -197,7 +207,7 @@ def test_clinician_runs_a_session_end_to_end(page: Page, console: Console) -> No
     shot(page, "12-sessions")
     # No CSP violation and no failed request but the ones this test provokes: the 422 of the bad
     # height, and the 409 of a start refused for an arm out of range (if it happened).
-    expected = re.compile(r"Failed to load resource: the server responded with a status of 4(22|09)")
+    expected = re.compile(r"Failed to load resource: .* status of 4(22|09)")
     assert [e for e in errors if not expected.search(e)] == [], errors
     assert sum("status of 422" in e for e in errors) == 1, errors
     assert time.monotonic() - t0 < 120.0

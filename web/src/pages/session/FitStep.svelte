@@ -40,7 +40,7 @@
 
   $effect(() => {
     const sid = st.session.id;
-    void api.GET("/api/v1/sessions/{session_id}/fit", { params: { path: { session_id: sid } } }).then(({ data }) => {
+    if (st.session.readiness.fit_recorded) void api.GET("/api/v1/sessions/{session_id}/fit", { params: { path: { session_id: sid } } }).then(({ data }) => {
       if (data === undefined) return;
       recorded = data;
       for (const f of FIELDS) values[f.key] = (data.inputs[f.key] as number | null | undefined) ?? null;

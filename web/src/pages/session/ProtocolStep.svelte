@@ -34,7 +34,7 @@
       const pick = [fromUrl, last].find((x) => x && protocols.some((p) => p.id === x));
       if (pick) chosenId = pick;
     });
-    void api.GET("/api/v1/sessions/{session_id}/fit", { params: { path: { session_id: st.session.id } } }).then(({ data }) => {
+    if (st.session.readiness.fit_recorded) void api.GET("/api/v1/sessions/{session_id}/fit", { params: { path: { session_id: st.session.id } } }).then(({ data }) => {
       fit = data ?? null;
     });
   });

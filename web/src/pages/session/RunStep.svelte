@@ -118,7 +118,10 @@
 
   // The arm sank outside the patient's range while unpowered: neither power-on nor a start is
   // granted until the controller slews it back (operator; audited; watch the patient).
-  const needsReturn = $derived((refusal ?? "").includes("return_to_range"));
+  let resetMessage = $state<string | null>(null);
+  const needsReturn = $derived(
+    (refusal ?? "").includes("return_to_range") || (resetMessage ?? "").includes("return_to_range"),
+  );
   let returning = $state(false);
   let returnMessage = $state<string | null>(null);
   let returnReason = $state("the arm sank outside the patient's range while unpowered");
@@ -153,6 +156,30 @@
     } else {
       returnMessage = `The return has not ended holding in IDLE (station: ${state ?? "unknown"}).`;
     }
+  }
+
+  // A latched fault (a trip, the e-stop) blocks every start: the operator resets it (audited).
+  const latched = $derived(
+    phase !== "running" && phase !== "starting" &&
+      (safety?.latched_fault === true || safety?.state === "FAULT" || safety?.state === "ESTOP"),
+  );
+  let resetReason = $state("");
+  let resetting = $state(false);
+
+  async function resetFault(event: SubmitEvent): Promise<void> {
+    event.preventDefault();
+    resetting = true;
+    resetMessage = null;
+    const { data, error: err } = await api.POST("/api/v1/status/reset-fault", { body: { reason: resetReason.trim() } });
+    resetting = false;
+    if (data === undefined || !data.accepted) {
+      resetMessage = `The reset was refused: ${data ? data.reason : errorText(err)}`;
+      return;
+    }
+    resetMessage = "The fault is reset (the station is OFF): start the trial again.";
+    refusal = null;
+    phase = "idle";
+    await refreshReadiness();
   }
 
   async function abort(): Promise<void> {
@@ -231,6 +258,15 @@
         <p class="reason">The controller powers on and slews the joints outside the range back at 0.1 rad/s. Watch the patient; the e-stop stops it.</p>
       </div>
     {/if}
+    {#if latched}
+      <form class="return" onsubmit={resetFault}>
+        <p><strong>A fault is latched{safety?.faults.length ? `: ${safety.faults.join(", ")}` : ""}.</strong> No trial starts until it is reset.</p>
+        <label for="reset-reason">Why the fault may be reset (audited)</label>
+        <input id="reset-reason" bind:value={resetReason} required />
+        <button type="submit" disabled={resetting || resetReason.trim().length < 3 || !session.can("operator")}>Reset the fault</button>
+      </form>
+    {/if}
+    {#if resetMessage}<p role="status" class="facts">{resetMessage}</p>{/if}
     {#if returnMessage}<p role="status" class="facts">{returnMessage}</p>{/if}
 
     <p class="actions">

@@ -35,7 +35,8 @@ export function doneSteps(st: SessionState): Record<StepKey, boolean> {
   return {
     patient: true,
     fit: st.session.readiness.fit_recorded,
-    don: st.session.readiness.don_complete,
+    // the don checklist's own record: readiness stops counting it once the doff is done
+    don: checklist(st, "don")?.complete === true,
     protocol: st.trials.length > 0,
     run: ran,
     doff: checklist(st, "doff")?.complete === true,
