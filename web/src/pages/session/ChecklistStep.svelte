@@ -119,7 +119,7 @@
             <span class="title">{s.title}</span>
             {#if s.safety}<span class="safety">safety</span>{/if}
             <span class="status">{s.status}</span>
-            {#if s.done_at}<div class="who">{who(s)}{s.elapsed_s !== null ? ` (+${clock(s.elapsed_s)})` : ""}</div>{/if}
+            {#if s.done_at}<div class="who">{who(s)}{s.elapsed_s !== null && s.elapsed_s >= 1 ? ` (+${clock(s.elapsed_s)})` : ""}</div>{/if}
             {#if s.note}<div class="who">Note: {s.note}</div>{/if}
             {#if s.skip_reason}<div class="who">Skip reason: {s.skip_reason}</div>{/if}
           </div>
