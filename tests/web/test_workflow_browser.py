@@ -55,16 +55,16 @@ def start_trial(page: Page) -> None:
     ret = page.get_by_role("button", name="Bring the arm back into range")
     reset = page.get_by_role("button", name="Reset the fault")
     for attempt in range(8):
-        if start.is_enabled():
+        if ret.is_visible():
+            ret.click()
+            expect(back_or_not).to_be_visible(timeout=30_000)
+        elif start.is_enabled():
             start.click()
             expect(progress.or_(refused)).to_be_visible(timeout=20_000)
             if progress.is_visible():
                 return
             expect(refused).to_contain_text("return_to_range")
             shot(page, f"07b-run-refused-{attempt}")
-        elif ret.is_visible():
-            ret.click()
-            expect(back_or_not).to_be_visible(timeout=30_000)
         elif reset.is_visible():
             page.get_by_label("Why the fault may be reset").fill("a trip on a loaded test machine")
             reset.click()

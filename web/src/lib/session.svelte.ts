@@ -77,6 +77,12 @@ class Session {
     return Math.max(0, (end - this.now) / 1000);
   }
 
+  /** True when the idle timeout (not the login's absolute end) comes first: a request helps. */
+  get idleBound(): boolean {
+    const e = this.expiry;
+    return e !== null && e.idleTimeoutS > 0 && e.lastActivityMs + e.idleTimeoutS * 1000 < e.expiresAtMs;
+  }
+
   /** True when the logged-in user's role is ``role`` or higher (viewer < operator < clinician < admin). */
   can(role: Role): boolean {
     return this.user !== null && ORDER.indexOf(this.user.role) >= ORDER.indexOf(role);

@@ -1,9 +1,10 @@
 <script lang="ts">
   // The login's end in view: a line "Your session ends in 2 min" once fewer than
   // WARN_BEFORE_S seconds are left (the earlier of the login's absolute end and its idle
-  // timeout), with a button that keeps the login alive (any answered request resets the idle
-  // timer). At zero the console asks the server, which answers 401: the login page then says
-  // that the session has expired.
+  // timeout), with a button that keeps the login alive when the idle timeout is the nearer end
+  // (any answered request resets the idle timer; the absolute end cannot be moved). At zero
+  // the console asks the server, which answers 401: the login page then says that the session
+  // has expired.
   import { formatRemaining, session, WARN_BEFORE_S } from "../session.svelte";
 
   const left = $derived(session.remainingS);
@@ -24,8 +25,12 @@
 {#if left !== null && left <= WARN_BEFORE_S}
   <div class="expiry" role="status" aria-live="polite">
     <strong>Your session ends in {formatRemaining(left)}.</strong>
-    Save your work; you will need to log in again.
-    <button type="button" onclick={keep}>Stay logged in</button>
+    {#if session.idleBound}
+      It ends for want of activity: any action keeps it.
+      <button type="button" onclick={keep}>Stay logged in</button>
+    {:else}
+      The login's time is up then: save your work; you will need to log in again.
+    {/if}
   </div>
 {/if}
 

@@ -151,6 +151,7 @@
     returning = false;
     if (holds) {
       refusal = null;
+      resetMessage = null;
       phase = "idle";
       returnMessage = "The arm is back inside the patient's range: start the trial again.";
     } else {
