@@ -260,11 +260,19 @@ class LiveServer:
         return r.json()
 
     def reset_fault_if_latched(self) -> None:
-        """After a kill the adopted controller has HEARTBEAT_LOST latched: reset it."""
+        """After a kill the adopted controller has HEARTBEAT_LOST latched (after an e-stop,
+        ESTOP): reset it. Where the unpowered shoulder crept past its limit meanwhile, the
+        reset is refused for the range, and the return into range (which clears the latch as
+        a reset does) is what brings it back."""
         st = self.status()
-        if st["safety_state"] in ("FAULT", "ESTOP") or st["faults"]:
-            self.post("/status/reset-fault", json={"reason": "server restarted after a crash"})
-            wait_for(lambda: self.status()["safety_state"] in ("OFF", "IDLE"), 10.0, "reset")
+        if not (st["safety_state"] in ("FAULT", "ESTOP") or st["faults"]):
+            return
+        r = self.api().post("/status/reset-fault", json={"reason": "reset after a test's trip"})
+        if r.status_code == 409 and "return_to_range" in r.text:
+            self.return_to_range()
+        elif r.status_code >= 400:
+            raise AssertionError(f"POST /status/reset-fault: {r.status_code} {r.text[:400]}")
+        wait_for(lambda: self.status()["safety_state"] in ("OFF", "IDLE"), 10.0, "reset")
 
     def return_to_range(self) -> str:
         """Bring the arm back inside the patient's range; wait until it holds there."""
