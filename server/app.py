@@ -3,7 +3,8 @@
 The database is opened and migrated (``alembic upgrade head``) when the app is built, so the
 app serves even where the ASGI lifespan does not run (schemathesis in-process). The lifespan
 starts and stops the controller side: the station monitor (heartbeat, telemetry figures) and,
-unless told not to, the supervised controller child process. It also anchors the audit chain
+unless told not to, the supervised controller child process and the 3D view's viser process
+(server/console/viewer.py). It also anchors the audit chain
 (server/domain/anchor.py) at start and stop and every ``audit_anchor_interval_s`` between.
 """
 
@@ -28,6 +29,7 @@ from server.api.limits import BodyLimitMiddleware
 from server.api.main import API_PREFIX, api_routers
 from server.api.security_headers import SecurityHeadersMiddleware
 from server.console.static import install_console
+from server.console.viewer import ViewerProcess, install_viewer
 from server.core.config import Settings
 from server.services import AppServices, build_services, default_controller_command
 
@@ -95,12 +97,15 @@ def create_app(
     svc = services
 
     @asynccontextmanager
-    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if svc.monitor is not None:
             svc.monitor.start()
         if svc.supervisor is not None:
             svc.supervisor.start()
             _keep_off_the_controllers_cpu()
+        if svc.settings.viewer and svc.monitor is not None:  # the 3D view (docs/viewer.md)
+            app.state.viewer = ViewerProcess(svc)
+            app.state.viewer.start()
         if svc.trials is not None:
             svc.dry_runner.warm()  # after the affinity: the worker keeps off the controller too
         svc.anchor_audit("server.start")  # the audit head, outside the database
@@ -122,6 +127,8 @@ def create_app(
             if svc.trials is not None:
                 svc.trials.shutdown()
             svc.dry_runner.close()
+            if app.state.viewer is not None:
+                app.state.viewer.stop()
             if svc.supervisor is not None:
                 svc.supervisor.stop()
             if svc.monitor is not None:
@@ -140,10 +147,12 @@ def create_app(
         telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
     )
     app.state.services = svc
+    app.state.viewer = None  # a ViewerProcess while the lifespan runs (settings.viewer)
     install_error_handlers(app)
     for router in api_routers:
         app.include_router(router, prefix=API_PREFIX)
     annotate_roles(app)
+    install_viewer(app)
     install_console(app, svc.settings.web_dir)
     app.add_middleware(BodyLimitMiddleware)  # 413/408 before a body is parsed (limits.py)
     app.add_middleware(CloseSessionsMiddleware)

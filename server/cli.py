@@ -8,7 +8,7 @@ This module imports the standard library only: ``limpact --help`` imports it to 
 commands, and what a command needs (FastAPI, SQLAlchemy, pydantic) is imported when it runs.
 
     limpact serve [--data-dir DIR] [--host H] [--port N] [--backend sim|daq] [--station NAME]
-                  [--no-controller] [--controller-command CMD]
+                  [--no-controller] [--no-viewer] [--controller-command CMD]
                   [--tls-cert FILE --tls-key FILE]
     limpact user add NAME --role ROLE [--password-file FILE]   (else the password from stdin)
     limpact user passwd NAME [--password-file FILE]
@@ -74,6 +74,7 @@ def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
         "--station", default=None, help="station name of the controller (default 'default')"
     )
     p.add_argument("--no-controller", action="store_true", help="do not start a controller process")
+    p.add_argument("--no-viewer", action="store_true", help="do not start the 3D view (/viewer/)")
     p.add_argument(
         "--controller-command",
         default=None,
@@ -162,6 +163,8 @@ def _settings(args: argparse.Namespace) -> object:
     overrides: dict[str, object] = {}
     if getattr(args, "data_dir", None) is not None:
         overrides["data_dir"] = args.data_dir
+    if getattr(args, "no_viewer", False):
+        overrides["viewer"] = False
     for name in ("host", "port", "backend", "station", "controller_command", "tls_cert", "tls_key"):
         value = getattr(args, name, None)
         if value is not None:

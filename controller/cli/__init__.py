@@ -8,7 +8,7 @@ database; ``limpact --help`` imports every command's module, which is light by r
 library at import time; the heavy modules are imported when a command runs), and lists every
 command with its one-line purpose. Today:
 
-    controller/cli/commands.py   sim, controller, doctor
+    controller/cli/commands.py   sim, controller, doctor, view
     server/cli.py                serve, user, audit, export, import
 
 :class:`Parser` is the one argument parser of every command: a bad argument (an unknown

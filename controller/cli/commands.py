@@ -31,7 +31,7 @@ from typing import Any
 from controller.cli import Command, Parser
 from controller.rt.pacing import PACING_METHODS  # standard library only: cheap at start-up
 
-__all__ = ["CONTROLLER", "DOCTOR", "SIM"]
+__all__ = ["CONTROLLER", "DOCTOR", "SIM", "VIEW"]
 
 
 def _num(v: Any, nd: int = 1) -> str:
@@ -475,4 +475,21 @@ DOCTOR = Command(
     "check the real-time loop on this computer (sim backend)",
     _add_doctor_arguments,
     _main,
+)
+
+
+def _add_view_arguments(parser: argparse.ArgumentParser) -> None:
+    from controller.view.app import add_arguments  # standard library only at import
+
+    add_arguments(parser)
+
+
+def _view(args: argparse.Namespace) -> int:
+    from controller.view.app import run
+
+    return run(args)
+
+
+VIEW = Command(
+    "view", "the 3D view of a station (viser, on 127.0.0.1 only)", _add_view_arguments, _view
 )

@@ -26,6 +26,7 @@ from server.api.routes import (
     status,
     trials,
     users,
+    viewer,
 )
 
 __all__ = ["API_PREFIX", "api_routers"]
@@ -46,5 +47,6 @@ api_routers: tuple[APIRouter, ...] = tuple(
         protocols,
         audit,
         users,
+        viewer,
     )
 )

@@ -16,6 +16,8 @@ headers"):
 * ``X-Content-Type-Options: nosniff``, ``Referrer-Policy: no-referrer``,
   ``Cross-Origin-Opener-Policy`` and ``Cross-Origin-Resource-Policy: same-origin``, a
   ``Permissions-Policy`` that turns off camera, microphone and geolocation;
+* a route may set its own ``Content-Security-Policy`` (and then its own ``X-Frame-Options``):
+  the 3D view's proxied page (server/console/viewer.py) does, nothing else;
 * ``Cache-Control: no-store`` unless the route set its own (every API answer may carry patient
   data, and a shared station's browser cache must not keep it);
 * ``Strict-Transport-Security`` when the request came over HTTPS (``limpact serve --tls-cert``,
@@ -100,8 +102,12 @@ class SecurityHeadersMiddleware:
                     if name == b"host":
                         host = value
                         break
-                headers.extend(_STATIC)
-                headers.append(self._csp_for(host))
+                own = {name.lower() for name, _ in headers}
+                if b"content-security-policy" in own:  # a route with its own (the 3D view's)
+                    headers.extend(h for h in _STATIC if h[0] not in own)
+                else:
+                    headers.extend(_STATIC)
+                    headers.append(self._csp_for(host))
                 if not any(name.lower() == b"cache-control" for name, _ in headers):
                     headers.append(_NO_STORE)
                 if scope.get("scheme") == "https":

@@ -75,6 +75,8 @@ class Settings(BaseSettings):
     tls_cert, tls_key : PEM certificate (chain) and private key: serve HTTPS (both or neither)
     allowed_origins : browser origins accepted besides the server's own (``scheme://host[:port]``,
         for a reverse proxy that rewrites ``Host``; server/api/security_headers.py)
+    viewer : start the 3D view (a viser child process on loopback, proxied at ``/viewer/``;
+        ``LIMPACT_VIEWER``, ``limpact serve --no-viewer``)
     csp_frame_src : origins the console may frame besides its own (a viser server's page)
     web_dir : the console's build (``npm run build`` in ``web/``), served at ``/``; default
         ``web/dist`` of the source tree (``LIMPACT_WEB_DIR``)
@@ -110,6 +112,7 @@ class Settings(BaseSettings):
     tls_key: Path | None = None
     allowed_origins: list[str] = Field(default_factory=list)
     csp_frame_src: list[str] = Field(default_factory=list)
+    viewer: bool = True
     web_dir: Path | None = None
     login_free_failures: int = Field(default=3, ge=0, le=1000)
     login_delay_base_s: float = Field(default=1.0, gt=0, le=3600.0)
