@@ -99,7 +99,7 @@ class ViewerProcess:
         log = open(self.dir / "viewer.log", "ab")  # noqa: SIM115 - the child keeps it
         cmd = [
             sys.executable, "-m", "controller.view", "--station", self.station,
-            "--port", str(self.port), "--scene", str(self.scene_path),
+            "--port", str(self.port), "--scene", str(self.scene_path), "--stats",
         ]  # fmt: skip
         root = Path(__file__).resolve().parents[2]
         self._proc = subprocess.Popen(cmd, stdout=log, stderr=log, cwd=root, close_fds=True)
@@ -274,17 +274,21 @@ def install_viewer(app: FastAPI) -> None:
         if viewer is None:
             return Response("the 3D view is off (limpact serve --no-viewer)", status_code=503)
         url = f"http://127.0.0.1:{viewer.port}/{path}"
-        try:
-            upstream = await client.get(
-                url, headers={"accept-encoding": request.headers.get("accept-encoding", "")}
-            )
+        accept = "gzip" if "gzip" in request.headers.get("accept-encoding", "") else "identity"
+        try:  # the raw bytes: a gzip answer stays gzip, its Content-Length stays right
+            req = client.build_request("GET", url, headers={"accept-encoding": accept})
+            upstream = await client.send(req, stream=True)
+            try:
+                body = b"".join([chunk async for chunk in upstream.aiter_raw()])
+            finally:
+                await upstream.aclose()
         except httpx.HTTPError as exc:
             return Response(f"the 3D view is not answering: {exc}", status_code=503)
         headers = {k: v for k, v in upstream.headers.items() if k.lower() in _PASS_HEADERS}
         headers["content-security-policy"] = viewer_csp(request.headers.get("host"))
         headers["x-frame-options"] = "SAMEORIGIN"
         headers["cache-control"] = "no-store"
-        return Response(upstream.content, status_code=upstream.status_code, headers=headers)
+        return Response(body, status_code=upstream.status_code, headers=headers)
 
     async def redirect(request: Request) -> Response:
         return RedirectResponse(f"{VIEWER_PREFIX}/", status_code=307)
