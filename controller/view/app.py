@@ -91,7 +91,9 @@ class _Viewer:
             server.stop()
             sys.stderr.write(f"limpact view: error: port {args.port} is taken\n")
             return 1
-        server.gui.configure_theme(control_layout="collapsible", show_logo=False)
+        server.gui.configure_theme(
+            control_layout="floating", control_width="small", show_logo=False
+        )
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: setattr(self, "stop", True))
         scene = StationScene(server)

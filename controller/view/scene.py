@@ -105,9 +105,14 @@ class StationScene:
         self._label_count = 0
         scene = server.scene
         scene.set_up_direction("+z")
-        scene.add_grid("/floor", width=1.6, height=1.6, position=(0.0, 0.0, -0.75))
-        server.initial_camera.position = (1.15, -1.05, 0.25)
-        server.initial_camera.look_at = (0.05, 0.0, -0.25)
+        # Cheap to draw (a console PC may render in software): no environment map, no shadows.
+        scene.configure_environment_map(hdri=None)
+        scene.configure_default_lights(enabled=True, cast_shadow=False)
+        scene.add_grid(
+            "/floor", width=1.6, height=1.6, position=(0.0, 0.0, -0.75), shadow_opacity=0.0
+        )
+        server.initial_camera.position = (0.80, -0.95, 0.05)
+        server.initial_camera.look_at = (0.0, -0.12, -0.22)
         self._status = scene.add_label(
             "/status/text",
             "starting",
@@ -132,6 +137,8 @@ class StationScene:
         scene = self.server.scene
         for handle in (*self._bodies.values(), *self._ghost.values()):
             handle.remove()
+        for nodes in self._joints:
+            nodes.label.remove()
         self._bodies.clear()
         self._ghost.clear()
         self._joints.clear()
@@ -187,12 +194,12 @@ class StationScene:
             marker = scene.add_icosphere(
                 f"{parent}/angle_q{j + 1}", radius=0.013, color=(255, 255, 255), position=centre
             )
-            label = scene.add_label(
-                f"{parent}/label_q{j + 1}",
+            label = scene.add_label(  # a column beside the arm: the joints' labels never overlap
+                f"/labels/q{j + 1}",
                 f"q{j + 1}",
-                position=tuple(centre + np.array([0.0, 0.0, 0.05])),
-                font_screen_scale=0.8,
-                anchor="bottom-center",
+                position=(0.0, -0.42, 0.12 - 0.075 * j),
+                font_screen_scale=1.0,
+                anchor="center-right",
             )
             self._joints.append(_JointNodes(motor, marker, label, centre))
         self._last_q = None

@@ -316,6 +316,8 @@ def install_viewer(app: FastAPI) -> None:
     app.add_api_route(
         f"{VIEWER_PREFIX}/{{path:path}}", page, methods=["GET"], include_in_schema=False
     )
+    # viser's client connects to its page's address without the trailing slash
+    app.add_api_websocket_route(VIEWER_PREFIX, socket_)
     app.add_api_websocket_route(f"{VIEWER_PREFIX}/", socket_)
     app.add_api_websocket_route(f"{VIEWER_PREFIX}/{{path:path}}", socket_)
 

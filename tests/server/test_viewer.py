@@ -55,6 +55,20 @@ def _viewer_pid_and_port(live: LiveServer) -> tuple[int, int]:
     return int(pid), int(argv[argv.index(b"--port") + 1])
 
 
+def _into_range(srv: LiveServer) -> None:
+    """Return the arm into the patient's range unless it is inside already (the controller
+    refuses a return then)."""
+    r = srv.api().post("/status/return-to-range", json={"reason": "the arm sank, unpowered"})
+    if r.status_code == 409 and "every joint is inside" in r.text:
+        return
+    assert r.status_code < 400, r.text
+    wait_for(
+        lambda: (s := srv.status())["safety_state"] == "IDLE" and s["mode"] == "hold",
+        10.0,
+        "the return into range",
+    )
+
+
 def _listening(port: int) -> list[str]:
     """Local addresses (hex, as /proc/net/tcp{,6} writes them) listening on ``port``."""
     found = []

@@ -1,0 +1,132 @@
+"""The 3D view in a real browser: the console's #/viewer page frames viser's page (proxied at
+/viewer/), its canvas renders, and the pose moves while a trial moves the arm; then the same
+trial replays through the page's form. Screenshots go to /tmp/shots-viewer/.
+
+The viewer's own figures (scene updates per second, its CPU use) come from its ``--stats``
+lines in ``<data>/viewer/viewer.log`` and are printed (``pytest -s``).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+from playwright.sync_api import Locator, Page, expect
+
+from tests.server.live import LiveServer, stretch_protocol, wait_for
+from tests.web.conftest import Console
+from tests.web.test_smoke_browser import login
+
+SHOTS = Path("/tmp/shots-viewer")
+
+
+def _pixels(element: Locator, name: str) -> np.ndarray:
+    png = element.screenshot(path=str(SHOTS / name), timeout=30_000)
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def _changed_fraction(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.mean(np.any(np.abs(a - b) > 24, axis=2)))
+
+
+def _into_range(srv: LiveServer) -> None:
+    """Return the arm into the patient's range unless it is inside already (the controller
+    refuses a return then)."""
+    r = srv.api().post("/status/return-to-range", json={"reason": "the arm sank, unpowered"})
+    if r.status_code == 409 and "every joint is inside" in r.text:
+        return
+    assert r.status_code < 400, r.text
+    wait_for(
+        lambda: (s := srv.status())["safety_state"] == "IDLE" and s["mode"] == "hold",
+        10.0,
+        "the return into range",
+    )
+
+
+def _start_trial(srv: LiveServer, sid: str, protocol_id: str) -> dict[str, Any]:
+    """Start a trial; the unpowered arm sinks slowly out of the patient's range (just inside
+    it, a return is refused, and by the power-on it may be out): return it and try again."""
+    for _ in range(4):
+        _into_range(srv)
+        r = srv.api().post(f"/sessions/{sid}/trials", json={"protocol_id": protocol_id})
+        if r.status_code < 400:
+            return dict(r.json())
+        assert r.status_code == 409 and "range-of-motion stop" in r.text, r.text
+    raise AssertionError(f"the trial could not start: {r.text}")
+
+
+def _stats(console: Console) -> list[dict[str, float]]:
+    log = (console.server.data / "viewer" / "viewer.log").read_text().splitlines()
+    return [json.loads(line) for line in log if line.startswith("{")]
+
+
+def test_the_3d_view_renders_and_follows_the_arm(page: Page, console: Console) -> None:
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.set_viewport_size({"width": 1100, "height": 800})  # software WebGL: keep it small
+    login(page, console, "viewer")
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.goto(console.url + "/#/viewer")
+    frame_el = page.locator('iframe[title^="3D view"]')
+    expect(frame_el).to_be_visible(timeout=30_000)
+    canvas = page.frame_locator('iframe[title^="3D view"]').locator("canvas").first
+    expect(canvas).to_be_visible(timeout=60_000)
+    expect(page.get_by_role("link", name="Open in its own tab")).to_have_attribute(
+        "href", "/viewer/"
+    )
+
+    srv = console.server
+    sid = srv.ready_session("VIEW-B1")
+    time.sleep(8.0)  # the first frames (software rendering), the fit's lengths and limits
+    before = _pixels(frame_el, "live-before.png")
+    proto = srv.post("/protocols", json=stretch_protocol("view stretch", 8.0))
+    trial = _start_trial(srv, sid, proto["id"])
+    wait_for(
+        lambda: srv.api().get(f"/trials/{trial['id']}").json()["status"] == "running",
+        30.0,
+        "the trial to run",
+    )
+    time.sleep(1.5)
+    during_1 = _pixels(frame_el, "live-during-1.png")
+    time.sleep(1.5)
+    during_2 = _pixels(frame_el, "viewer.png")
+    moved = max(_changed_fraction(before, during_1), _changed_fraction(during_1, during_2))
+    print(f"pixels changed while the arm moves: {moved:.3f}")
+    assert moved > 0.005, moved  # the arm (a few % of the image) moved
+
+    done = wait_for(
+        lambda: (
+            (t := srv.api().get(f"/trials/{trial['id']}").json())["status"]
+            not in ("running", "starting")
+            and t
+        ),
+        60.0,
+        "the trial's end",
+    )
+    assert done["status"] == "completed", done
+    watched = [s for s in _stats(console) if s["clients"] > 0]
+    print("viewer figures while watched:", watched[-4:])
+    assert watched and max(s["updates_per_s"] for s in watched) > 10.0, watched
+    assert max(s["cpu_pct"] for s in watched) < 90.0, watched
+
+    # the replay of the same trial, through the page's own form
+    page.get_by_label("Replay a trial").check()
+    page.get_by_label("Trial id").fill(trial["id"])
+    page.get_by_role("button", name="Replay").click()
+    expect(page.locator('iframe[title*="replay"]')).to_be_visible(timeout=30_000)
+    inner = page.frame_locator('iframe[title^="3D view"]')
+    expect(inner.locator("canvas").first).to_be_visible(timeout=60_000)
+    expect(inner.get_by_text("time (s)").first).to_be_visible(timeout=30_000)
+    time.sleep(2.0)
+    page.locator('iframe[title^="3D view"]').screenshot(
+        path=str(SHOTS / "replay.png"), timeout=30_000
+    )
+    page.get_by_label("Live station").check()
+    wait_for(lambda: srv.api().get("/viewer").json()["mode"] == "live", 10.0, "live again")
+    csp = [e for e in errors if "Content Security Policy" in e or "Refused" in e]
+    assert csp == [], csp
