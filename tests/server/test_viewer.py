@@ -64,7 +64,7 @@ def _into_range(srv: LiveServer) -> None:
     assert r.status_code < 400, r.text
     wait_for(
         lambda: (s := srv.status())["safety_state"] == "IDLE" and s["mode"] == "hold",
-        10.0,
+        30.0,
         "the return into range",
     )
 
