@@ -207,11 +207,12 @@ class _ReplayControls:
             self.duration_s = max(recording.duration_s, 0.01)
             self.slider.max = round(self.duration_s, 2)
             self.t_s = 0.0
+            self._last = time.monotonic()
             self.playing = True
             self.play.label = "pause"
 
     def advance(self, now: float) -> float:
-        dt = now - self._last
+        dt = min(now - self._last, 0.1)  # a stall (or the first call) never jumps ahead
         self._last = now
         if self.playing:
             self.t_s += dt * float(str(self.speed.value).rstrip("x"))
