@@ -103,8 +103,7 @@ def create_app(
         if svc.supervisor is not None:
             svc.supervisor.start()
             _keep_off_the_controllers_cpu()
-        if svc.settings.viewer and svc.monitor is not None:  # the 3D view (docs/viewer.md)
-            app.state.viewer = ViewerProcess(svc)
+        if app.state.viewer is not None and svc.monitor is not None:  # docs/viewer.md
             app.state.viewer.start()
         if svc.trials is not None:
             svc.dry_runner.warm()  # after the affinity: the worker keeps off the controller too
@@ -147,7 +146,8 @@ def create_app(
         telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
     )
     app.state.services = svc
-    app.state.viewer = None  # a ViewerProcess while the lifespan runs (settings.viewer)
+    # The 3D view (settings.viewer): its scene always, its process while the lifespan runs.
+    app.state.viewer = ViewerProcess(svc) if svc.settings.viewer else None
     install_error_handlers(app)
     for router in api_routers:
         app.include_router(router, prefix=API_PREFIX)

@@ -107,13 +107,13 @@ class ViewerProcess:
         logger.info("3D view: pid %d on 127.0.0.1:%d", self._proc.pid, self.port)
 
     def start(self) -> None:
-        """Write the default scene, start the viewer and the thread that watches both."""
-        write_scene(self.scene_path, self.scene)
-        self._spawn()
+        """Start the thread that writes the scene, starts the viewer and watches both (off the
+        app's start-up path: the lifespan only starts a thread)."""
         self._thread = threading.Thread(target=self._watch, name="viewer", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
+        """Stop the watcher and the process (nothing to do if it never started)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
@@ -131,6 +131,12 @@ class ViewerProcess:
         return self._proc.pid if self._proc is not None else None
 
     def _watch(self) -> None:
+        try:
+            write_scene(self.scene_path, self.scene)
+            self._spawn()
+        except OSError:
+            logger.exception("3D view: could not start the viewer")
+            return
         while not self._stop.wait(_POLL_S):
             proc = self._proc
             if proc is not None and proc.poll() is not None:
