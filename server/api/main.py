@@ -28,6 +28,7 @@ from server.api.routes import (
     stream,
     trials,
     users,
+    viewer,
 )
 
 __all__ = ["API_PREFIX", "api_routers"]
@@ -50,5 +51,6 @@ api_routers: tuple[APIRouter, ...] = tuple(
         audit,
         users,
         stream,
+        viewer,
     )
 )
