@@ -103,6 +103,7 @@ def first_load(browser: Any, url: str, user: str, password: str) -> tuple[float,
     page.get_by_label("User name").wait_for()
     login_s = time.perf_counter() - t0
     _login(ctx, url, user, password)
+    page = ctx.new_page()  # a fresh load with the login's cookie
     t0 = time.perf_counter()
     page.goto(url + "/" + DASHBOARD)
     page.get_by_role("navigation", name="Main").wait_for()
