@@ -30,7 +30,7 @@ LIMPACT = Path(sys.executable).with_name("limpact")
 #: What ``limpact controller`` and ``limpact --help`` must not import (top-level packages).
 WEB_AND_DATABASE = ("fastapi", "starlette", "uvicorn", "sqlalchemy", "alembic", "pydantic")
 #: Every command, by the package that contributes it.
-CONTROLLER_COMMANDS = ("controller", "doctor", "sim")
+CONTROLLER_COMMANDS = ("controller", "doctor", "sim", "view")
 SERVER_COMMANDS = ("audit", "export", "import", "serve", "user")
 
 # (argv, strings the one error line must contain: the value given and the allowed range)
@@ -189,7 +189,12 @@ def test_the_installed_commands_are_the_packages_commands() -> None:
     """Every command is an entry point whose object is the package's :class:`Command`."""
     eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
     assert set(eps) == {*CONTROLLER_COMMANDS, *SERVER_COMMANDS}
-    ours = (controller_commands.SIM, controller_commands.CONTROLLER, controller_commands.DOCTOR)
+    ours = (
+        controller_commands.SIM,
+        controller_commands.CONTROLLER,
+        controller_commands.DOCTOR,
+        controller_commands.VIEW,
+    )
     expected = {**{c.name: c for c in ours}, **_server_commands()}
     for name, ep in eps.items():
         command = ep.load()

@@ -73,11 +73,12 @@ class Console:
 
 @pytest.fixture(scope="session")
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
-    """``limpact serve`` with its simulated controller (not real-time: the machine is shared)
-    and one account per role."""
+    """``limpact serve`` with its simulated controller, real-time as in production (SCHED_FIFO
+    and pinned: a browser and a server beside it on two cores would otherwise make it trip on
+    missed deadlines), and one account per role."""
     _need_browser_and_build()
     work = tmp_path_factory.mktemp("console")
-    server = LiveServer(work, realtime=False)
+    server = LiveServer(work)
     passwords = {role: server.add_user(role, role) for role in ROLES}
     server.start()
     try:

@@ -37,7 +37,7 @@ def take(out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     with tempfile.TemporaryDirectory(prefix="limpact-shots-") as work:
-        server = LiveServer(Path(work), realtime=False)
+        server = LiveServer(Path(work))
         password = server.add_user("admin", "admin")
         server.start()
         try:

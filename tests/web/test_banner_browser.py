@@ -117,7 +117,7 @@ def test_stopped_controller_shows_not_responding_in_500_ms(page: Page, console: 
 
 
 def test_server_gone_shows_connection_lost_in_1_s_and_clears(page: Page, tmp_path: Path) -> None:
-    server = LiveServer(tmp_path, realtime=False)
+    server = LiveServer(tmp_path)
     password = server.add_user("viewer", "viewer")
     server.start()
     try:
