@@ -286,6 +286,36 @@ class LiveServer:
         )
         return str(reason)
 
+    def into_range(self) -> None:
+        """Return the arm into the patient's range, best effort (a latched fault is reset
+        first; a return that is refused, or that trips on the way, is left to the caller's
+        next try)."""
+        self.reset_fault_if_latched()
+        r = self.api().post("/status/return-to-range", json={"reason": "the arm sank, unpowered"})
+        if r.status_code >= 400:
+            return
+        with contextlib.suppress(TimeoutError):
+            wait_for(
+                lambda: (
+                    (s := self.status())["safety_state"] in ("FAULT", "ESTOP")
+                    or (s["safety_state"] == "IDLE" and s["mode"] == "hold")
+                ),
+                30.0,
+                "the return into range",
+            )
+
+    def start_trial(self, sid: str, protocol_id: str) -> dict[str, Any]:
+        """Start a trial; the unpowered arm sinks slowly out of the patient's range (just
+        inside it, a return is refused, and by the power-on it may be out): return it and try
+        again, up to five times."""
+        for _ in range(5):
+            self.into_range()
+            r = self.api().post(f"/sessions/{sid}/trials", json={"protocol_id": protocol_id})
+            if r.status_code < 400:
+                return dict(r.json())
+            assert r.status_code == 409, r.text
+        raise AssertionError(f"the trial could not start: {r.text}")
+
     def ready_session(self, code: str) -> str:
         """A session with a fit and a complete don checklist; returns its id."""
         p = self.post("/patients", json={**PATIENT, "code": code})

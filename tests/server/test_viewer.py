@@ -7,7 +7,6 @@ One ``limpact serve`` (simulated controller, no real-time scheduling) serves the
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import subprocess
 import sys
@@ -54,37 +53,6 @@ def _viewer_pid_and_port(live: LiveServer) -> tuple[int, int]:
     pid = wait_for(lambda: live.api().get("/viewer").json()["viewer_pid"], 20.0, "the viewer")
     argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     return int(pid), int(argv[argv.index(b"--port") + 1])
-
-
-def _into_range(srv: LiveServer) -> None:
-    """Return the arm into the patient's range (best effort: on this loaded machine the
-    non-real-time controller may trip on the way; the fault is reset and the trial's start
-    tries again)."""
-    srv.reset_fault_if_latched()
-    r = srv.api().post("/status/return-to-range", json={"reason": "the arm sank, unpowered"})
-    if r.status_code >= 400:
-        return
-    with contextlib.suppress(TimeoutError):
-        wait_for(
-            lambda: (
-                (s := srv.status())["safety_state"] in ("FAULT", "ESTOP")
-                or (s["safety_state"] == "IDLE" and s["mode"] == "hold")
-            ),
-            30.0,
-            "the return into range",
-        )
-
-
-def _start_trial(srv: LiveServer, sid: str, protocol_id: str) -> dict[str, Any]:
-    """Start a trial; the unpowered arm sinks slowly out of the patient's range (just inside
-    it, a return is refused, and by the power-on it may be out): return it and try again."""
-    for _ in range(5):
-        _into_range(srv)
-        r = srv.api().post(f"/sessions/{sid}/trials", json={"protocol_id": protocol_id})
-        if r.status_code < 400:
-            return dict(r.json())
-        assert r.status_code == 409, r.text
-    raise AssertionError(f"the trial could not start: {r.text}")
 
 
 def _listening(port: int) -> list[str]:
@@ -167,7 +135,7 @@ def test_the_websocket_needs_a_login_and_the_own_origin(live: LiveServer) -> Non
 def test_replay_a_trial_and_back_to_live(live: LiveServer) -> None:
     sid = live.ready_session("VIEW-1")
     proto = live.post("/protocols", json=prbs_protocol("view short", 2.0))
-    trial = _start_trial(live, sid, proto["id"])  # the fit narrows the range: return first
+    trial = live.start_trial(sid, proto["id"])  # the fit narrows the range: return first
     done = wait_for(
         lambda: (
             (t := live.api().get(f"/trials/{trial['id']}").json())["status"] != "running"

@@ -8,18 +8,16 @@ lines in ``<data>/viewer/viewer.log`` and are printed (``pytest -s``).
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from PIL import Image
 from playwright.sync_api import Locator, Page, expect
 
-from tests.server.live import LiveServer, stretch_protocol, wait_for
+from tests.server.live import stretch_protocol, wait_for
 from tests.web.conftest import Console
 from tests.web.test_smoke_browser import login
 
@@ -33,37 +31,6 @@ def _pixels(element: Locator, name: str) -> np.ndarray:
 
 def _changed_fraction(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean(np.any(np.abs(a - b) > 24, axis=2)))
-
-
-def _into_range(srv: LiveServer) -> None:
-    """Return the arm into the patient's range (best effort: on this loaded machine the
-    non-real-time controller may trip on the way; the fault is reset and the trial's start
-    tries again)."""
-    srv.reset_fault_if_latched()
-    r = srv.api().post("/status/return-to-range", json={"reason": "the arm sank, unpowered"})
-    if r.status_code >= 400:
-        return
-    with contextlib.suppress(TimeoutError):
-        wait_for(
-            lambda: (
-                (s := srv.status())["safety_state"] in ("FAULT", "ESTOP")
-                or (s["safety_state"] == "IDLE" and s["mode"] == "hold")
-            ),
-            30.0,
-            "the return into range",
-        )
-
-
-def _start_trial(srv: LiveServer, sid: str, protocol_id: str) -> dict[str, Any]:
-    """Start a trial; the unpowered arm sinks slowly out of the patient's range (just inside
-    it, a return is refused, and by the power-on it may be out): return it and try again."""
-    for _ in range(5):
-        _into_range(srv)
-        r = srv.api().post(f"/sessions/{sid}/trials", json={"protocol_id": protocol_id})
-        if r.status_code < 400:
-            return dict(r.json())
-        assert r.status_code == 409, r.text
-    raise AssertionError(f"the trial could not start: {r.text}")
 
 
 def _stats(console: Console) -> list[dict[str, float]]:
@@ -91,7 +58,7 @@ def test_the_3d_view_renders_and_follows_the_arm(page: Page, console: Console) -
     time.sleep(8.0)  # the first frames (software rendering), the fit's lengths and limits
     before = _pixels(frame_el, "live-before.png")
     proto = srv.post("/protocols", json=stretch_protocol("view stretch", 8.0))
-    trial = _start_trial(srv, sid, proto["id"])
+    trial = srv.start_trial(sid, proto["id"])
     wait_for(
         lambda: srv.api().get(f"/trials/{trial['id']}").json()["status"] == "running",
         30.0,
