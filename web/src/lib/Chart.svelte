@@ -28,6 +28,9 @@
     xLog?: boolean;
     /** Fixed y range [min, max]; default auto. */
     yRange?: [number, number];
+    /** With an auto y range, the smallest span shown (a resting signal's sensor noise is not
+     *  blown up to the full height of the plot). */
+    yMinSpan?: number;
     /** Time axis in seconds without date formatting (default true). */
     plainX?: boolean;
     /** Horizontal lines drawn across the plot: limits and thresholds. */
@@ -48,6 +51,7 @@
     height = 220,
     xLog = false,
     yRange,
+    yMinSpan,
     plainX = true,
     bands = [],
     ondraw,
@@ -67,7 +71,17 @@
     if (hasY2) axes.push({ label: y2Label ?? "", stroke: "#333", scale: "y2", side: 1, grid: { show: false } });
     const scales: uPlot.Scales = {
       x: { time: !plainX, distr: xLog ? 3 : 1 },
-      y: yRange ? { range: yRange } : {},
+      y: yRange
+        ? { range: yRange }
+        : yMinSpan
+          ? {
+              range: (_u: uPlot, lo: number, hi: number): uPlot.Range.MinMax => {
+                if (!(hi - lo < yMinSpan)) return [lo, hi];
+                const mid = (lo + hi) / 2;
+                return [mid - yMinSpan / 2, mid + yMinSpan / 2];
+              },
+            }
+          : {},
     };
     if (hasY2) scales.y2 = {};
     return {
@@ -129,7 +143,7 @@
   /** What a rebuild depends on (series and scale options): compared by value, so a parent
    *  passing an equal new array (a live page re-rendering) does not rebuild the plot. */
   function buildKey(): string {
-    return JSON.stringify([series, yRange ?? null, xLabel, yLabel, y2Label ?? null, xLog, plainX, title, height]);
+    return JSON.stringify([series, yRange ?? null, yMinSpan ?? null, xLabel, yLabel, y2Label ?? null, xLog, plainX, title, height]);
   }
   let builtKey = "";
 

@@ -157,6 +157,7 @@
           series={ANGLE_SERIES}
           data={angleData[j] ?? empty()}
           yLabel="angle (deg)"
+          yMinSpan={2}
           height={180}
           bands={angleBands(j)}
           ondraw={i === 0 ? drawn : undefined}
@@ -168,6 +169,7 @@
           series={TORQUE_SERIES}
           data={torqueData[j] ?? empty()}
           yLabel="torque (N m)"
+          yMinSpan={1}
           height={180}
           bands={torqueBands(j)}
         />

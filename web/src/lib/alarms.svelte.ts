@@ -120,7 +120,13 @@ export function conditions(i: AlarmInputs): Condition[] {
       priority: "medium",
       text: `Controller heartbeat late (over ${(HEARTBEAT_LATE_S * 1000).toFixed(0)} ms old)`,
     });
-  } else if (st.server_heartbeat_age_s !== null && st.server_heartbeat_age_s > HEARTBEAT_LATE_S) {
+  } else if (
+    // after an e-stop the server withholds its heartbeat on purpose until the reset (a second
+    // way to the safe state, docs/safety.md): that is not an alarm of its own
+    !st.estop_active &&
+    st.server_heartbeat_age_s !== null &&
+    st.server_heartbeat_age_s > HEARTBEAT_LATE_S
+  ) {
     out.push({
       key: "hb-late-server",
       priority: "medium",

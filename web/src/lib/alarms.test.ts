@@ -32,6 +32,14 @@ describe("conditions", () => {
     expect(c).toEqual([{ key: "fault:TORQUE_LIMIT", priority: "high", text: `Fault TORQUE_LIMIT: ${text}` }]);
   });
 
+  it("raises a late server heartbeat, but not the one an e-stop withholds on purpose", () => {
+    const late = conditions(inputs({ state: state({ server_heartbeat_age_s: 0.2 }) }));
+    expect(late.map((a) => a.key)).toEqual(["hb-late-server"]);
+    const withheld = conditions(inputs({ state: state({ server_heartbeat_age_s: 0.2, estop_active: true }) }));
+    expect(withheld.map((a) => a.key)).not.toContain("hb-late-server");
+    expect(withheld.map((a) => a.key)).toContain("estop");
+  });
+
   it("orders the kinds of alarm by priority", () => {
     const c = conditions(inputs({
       notResponding: true,
