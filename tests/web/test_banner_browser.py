@@ -43,7 +43,16 @@ def wait_live(page: Page) -> None:
 
 
 def reset(console: Console) -> None:
-    console.server.reset_fault_if_latched()
+    """Reset the test's e-stop. A reset leaves the arm unpowered, and on a server that has run
+    for minutes the shoulder may have sunk close to its limit: the range stop then latches again
+    within seconds, and the next reset goes through the return into range, which holds the arm
+    powered inside the range."""
+    for _ in range(3):
+        console.server.reset_fault_if_latched()
+        time.sleep(2.0)
+        st = console.server.status()
+        if st["safety_state"] not in ("FAULT", "ESTOP") and not st["faults"]:
+            return
 
 
 def test_banner_is_visible_and_sticky(page: Page, console: Console) -> None:

@@ -30,7 +30,7 @@
     problem = "";
     const result = id
       ? await api.POST("/api/v1/trials/{trial_id}/replay", { params: { path: { trial_id: id } } })
-      : await api.GET("/api/v1/viewer");
+      : await api.POST("/api/v1/viewer/live"); // the page shows the live station, not a replay left on
     if (result.data) {
       caption = result.data.title;
       phase = "loading";
