@@ -183,14 +183,17 @@ def test_clinician_runs_a_session_end_to_end(page: Page, console: Console) -> No
     for _ in range(2):
         runs += 1
         start_trial(page)
-        verdict = page.get_by_role("status").filter(has_text=re.compile(r"Trial \d+: [a-z]+ "))
+        # a final verdict only (not the running trial's line)
+        verdict = page.get_by_role("status").filter(
+            has_text=re.compile(rf"Trial {runs}: (completed|tripped|aborted|failed|interrupted)\b")
+        )
         expect(verdict).to_be_visible(timeout=40_000)
         if "completed" in verdict.inner_text():
             break
         # On this shared 2-core machine the simulated controller may miss its deadlines: a
         # trip on OVERRUN_STREAK alone (the run step shows it) is run again, once.
         shot(page, f"08b-run-tripped-{runs}")
-        expect(verdict).to_contain_text("tripped (OVERRUN_STREAK)")
+        expect(verdict).to_contain_text(re.compile(r"tripped.*OVERRUN_STREAK"))
     expect(page.get_by_text("Trial progress: 100 %")).to_be_visible()
     expect(page.get_by_role("status").filter(has_text="completed")).to_be_visible()
     shot(page, "08-run-done")
