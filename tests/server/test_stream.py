@@ -58,7 +58,7 @@ class Live:
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
-    srv = LiveServer(tmp_path_factory.mktemp("stream"), realtime=False)
+    srv = LiveServer(tmp_path_factory.mktemp("stream"))  # real-time, as in production
     viewer_pw = srv.add_user("viewer", "viewer")
     srv.start()
     try:
@@ -348,8 +348,7 @@ def test_a_running_trial_shows_its_progress_block_and_limits(live: Live) -> None
             srv.api().post(f"/trials/{trial['id']}/abort", json={"reason": "the test is done"})
     with contextlib.suppress(AssertionError):
         srv.reset_fault_if_latched()
-    if not seen:
-        pytest.skip("the trial ended before the stream's first state (a trip at its start?)")
+    assert seen, f"no state message named the running trial (after it: {after[:1]})"
     s = seen[-1]
     print(f"\nstate during a trial: {json.dumps(s)}")
     assert s["trial"]["id"] == trial["id"]
