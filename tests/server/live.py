@@ -119,8 +119,12 @@ class LiveServer:
         realtime: bool = True,
         overrun_streak: int | None = None,
         heartbeat_timeout_s: float | None = None,
+        database_url: str | None = None,
+        secret_key: str | None = None,
+        controller: bool = True,
     ) -> None:
         self.work = Path(work)
+        self.work.mkdir(parents=True, exist_ok=True)
         self.data = self.work / "data"
         self.station = station or f"live{secrets.token_hex(4)}"
         self.port = free_port()
@@ -131,13 +135,21 @@ class LiveServer:
         self.heartbeat_timeout_s = heartbeat_timeout_s  # likewise (None: the default, 0.1 s)
         (self.work / "pw").write_text(self.password + "\n")
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("LIMPACT_")}
+        # Several servers on one database (stations of one installation): each its own account,
+        # the installation's key passed to all of them.
+        self.database_url = database_url
+        self.controller = controller
+        self.username = "live" if database_url is None else f"live-{self.station}"
+        if database_url is not None:
+            self.env["LIMPACT_DATABASE_URL"] = database_url
+        if secret_key is not None:
+            self.env["LIMPACT_SECRET_KEY"] = secret_key
         self.proc: subprocess.Popen[bytes] | None = None
         self.served = False  # it answered once (a server refused at start-up never did)
         self._log: IO[bytes] | None = None
         self.client: httpx.Client | None = None
-        self._server(
-            "user", "add", "live", "--role", "clinician", "--password-file", str(self.work / "pw")
-        )
+        pw = str(self.work / "pw")
+        self._server("user", "add", self.username, "--role", "clinician", "--password-file", pw)
 
     def add_user(self, username: str, role: str, password: str | None = None) -> str:
         """Add an account with ``role`` (the server's CLI, as an admin would); its password."""
@@ -164,6 +176,8 @@ class LiveServer:
             sys.executable, "-m", "server", "serve", "--data-dir", str(self.data),
             "--port", str(self.port), "--station", self.station,
         ]  # fmt: skip
+        if not self.controller:
+            cmd.append("--no-controller")
         extra = []
         if not self.realtime:  # as in production unless asked: SCHED_FIFO, pinned, mlockall
             extra.append("--no-realtime")
@@ -183,12 +197,13 @@ class LiveServer:
         wait_for(self._healthy, timeout_s, "the server")
         self.served = True
         token = httpx.post(
-            f"{self.base}/auth/token", data={"username": "live", "password": self.password}
+            f"{self.base}/auth/token", data={"username": self.username, "password": self.password}
         ).json()["access_token"]
         self.client = httpx.Client(
             base_url=self.base, headers={"Authorization": f"Bearer {token}"}, timeout=30.0
         )
-        wait_for(lambda: self.status()["alive"], timeout_s, "the controller")
+        if self.controller:
+            wait_for(lambda: self.status()["alive"], timeout_s, "the controller")
         self.settle()
         return self
 
