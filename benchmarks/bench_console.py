@@ -32,9 +32,12 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from playwright.sync_api import ViewportSize
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -46,6 +49,16 @@ from tests.web.conftest import CHROMIUM, CHROMIUM_ARGS, WEB_DIST  # noqa: E402
 
 DASHBOARD = "#/station"  # the live plots
 VIEWER = "#/viewer"
+#: A station PC's screen: the dashboards are scrolled to their live plots, which then fill it
+#: (only charts on screen are redrawn, so a smaller window would flatter the figures).
+VIEWPORT: ViewportSize = {"width": 1920, "height": 1080}
+
+
+def open_page(page: Any, url: str, target: str) -> None:
+    """Open ``target``; a dashboard is scrolled to its live plots, as an operator watches it."""
+    page.goto(url + "/" + target)
+    if target == DASHBOARD:
+        page.get_by_role("region", name="Live plots").scroll_into_view_if_needed()
 
 
 def bundle_gzip_kb() -> float:
@@ -158,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 ok &= max(login_s, shell_s) <= 1.0
 
-                ctx = browser.new_context()
+                ctx = browser.new_context(viewport=VIEWPORT)
                 _login(ctx, url, "operator", password)
                 targets = [DASHBOARD] * args.dashboards + ([] if args.no_viewer else [VIEWER])
                 pages = [ctx.new_page() for _ in targets]
@@ -168,7 +181,10 @@ def main(argv: list[str] | None = None) -> int:
                 for kind, k in block_schedule(args.pairs):
                     name = "open" if kind == "load" else "idle"
                     for page, target in zip(pages, targets, strict=True):
-                        page.goto(url + "/" + target if name == "open" else "about:blank")
+                        if name == "open":
+                            open_page(page, url, target)
+                        else:
+                            page.goto("about:blank")
                     time.sleep(2.0)  # the pages' start is not counted
                     reader.phase = f"{name}-{k}"
                     time.sleep(args.block_s)

@@ -24,7 +24,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_console import DASHBOARD, _login  # noqa: E402
+from bench_console import DASHBOARD, VIEWPORT, _login, open_page  # noqa: E402
 
 from tests.server.live import LiveServer  # noqa: E402
 from tests.web.conftest import CHROMIUM, CHROMIUM_ARGS, WEB_DIST  # noqa: E402
@@ -68,11 +68,11 @@ def main(argv: list[str] | None = None) -> int:
                     headless=True,
                     args=[*CHROMIUM_ARGS, "--enable-precise-memory-info"],
                 )
-                ctx = browser.new_context()
+                ctx = browser.new_context(viewport=VIEWPORT)
                 _login(ctx, url, "operator", password)
                 page = ctx.new_page()
                 cdp = ctx.new_cdp_session(page)
-                page.goto(url + "/" + DASHBOARD)
+                open_page(page, url, DASHBOARD)
                 page.get_by_role("navigation", name="Main").wait_for()
                 t0 = time.monotonic()
                 end = t0 + 60.0 * args.minutes

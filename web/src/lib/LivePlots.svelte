@@ -1,13 +1,14 @@
 <script lang="ts">
   // Live plots from the telemetry stream: reference vs measured angle (deg) and torque (N m) per
   // joint, the last `windowS` seconds, redrawn on animation frames that brought new samples
-  // (at most ~40 per second, >= 30 frames/s). Each joint keeps a ring of its four channels
-  // (q, ref_q, tau_meas, tau_ref: the controller's names, controller/control/station.py); a
-  // window is min/max-decimated to the chart's pixel width. The patient's limits in force are
-  // drawn as dashed lines.
-  import { flushSync, onDestroy, onMount } from "svelte";
-  import Chart, { type SeriesSpec } from "./Chart.svelte";
-  import { RingBuffer, type AlignedData } from "./ringbuffer";
+  // (30 per second, the rate asked for; fewer when the page cannot keep up). Each joint keeps a
+  // ring of its four channels (q, ref_q, tau_meas, tau_ref: the controller's names,
+  // controller/control/station.py); a window is min/max-decimated to the chart's pixel width
+  // and handed straight to the strip charts (LiveChart.svelte: no reactive state per frame).
+  // The patient's limits in force are drawn as dashed lines.
+  import { onDestroy, onMount } from "svelte";
+  import LiveChart, { type LiveSeries } from "./LiveChart.svelte";
+  import { RingBuffer } from "./ringbuffer";
   import type { HelloMessage, SampleFrame } from "./stream";
   import { telemetry } from "./telemetry.svelte";
 
@@ -26,11 +27,11 @@
     4: "q4 elbow flexion",
   };
   const RAD_TO_DEG = 180 / Math.PI;
-  const ANGLE_SERIES: SeriesSpec[] = [
+  const ANGLE_SERIES: LiveSeries[] = [
     { label: "reference (deg)", stroke: "#d46a00", dash: [6, 4], width: 1.5 },
     { label: "measured (deg)", stroke: "#0b5cad", width: 1.8 },
   ];
-  const TORQUE_SERIES: SeriesSpec[] = [
+  const TORQUE_SERIES: LiveSeries[] = [
     { label: "reference (N m)", stroke: "#d46a00", dash: [6, 4], width: 1.5 },
     { label: "measured (N m)", stroke: "#17713a", width: 1.8 },
   ];
@@ -44,12 +45,11 @@
   let helloSeen: HelloMessage | null = null;
   let dirty = false;
   let newest: { epoch: number; t: number } | null = null;
-  let raf = 0;
+  let raf = 0; // a requested animation frame (0: none)
   let unsubscribe: (() => void) | null = null;
   let width = $state(600);
-  const empty = (): AlignedData => [new Float64Array(0), new Float64Array(0), new Float64Array(0)];
-  let angleData = $state.raw<Record<number, AlignedData>>({});
-  let torqueData = $state.raw<Record<number, AlignedData>>({});
+  const angleCharts: Record<number, LiveChart> = {};
+  const torqueCharts: Record<number, LiveChart> = {};
 
   function makeRings(hello: HelloMessage): void {
     const rate = hello.rate_hz > 0 ? hello.rate_hz : 1000;
@@ -70,59 +70,78 @@
     if (frame.n > 0) {
       newest = { epoch: frame.epochUnixS, t: frame.t[frame.n - 1] };
       dirty = true;
+      schedule();
     }
   }
 
-  /** At most ~40 redraws per second (>= 30 frames/s asked), and no more often than keeps the
-   *  drawing (window + uPlot's paint of every chart) under a quarter of the main thread: on a
-   *  busy machine the plots slow down, the stream's messages (the banner's state) and a STOP
-   *  click do not queue behind them. */
-  const MIN_DRAW_MS = 24;
+  /** 30 redraws per second (the brief's rate; a small margin under 33.3 ms so a 60 Hz display's
+   *  every other frame qualifies), and no more often than keeps the drawing under a quarter of
+   *  the main thread: on a busy machine the plots slow down, the stream's messages (the
+   *  banner's state) and a STOP click do not queue behind them. An animation frame is asked
+   *  for only when new samples wait to be drawn (an idle page renders no frames), and only the
+   *  charts on screen are drawn (a chart scrolled out of view catches up when it returns). */
+  const MIN_DRAW_MS = 30;
   const DRAW_SHARE = 0.25;
   const LAG_YIELD_S = 0.2;
-  let lastDraw = 0;
+  let lastDraw = -Infinity;
   let drawCostMs = 0;
+  let timer: ReturnType<typeof setTimeout> | null = null;
+  let destroyed = false;
 
-  function draw(): void {
-    raf = requestAnimationFrame(draw);
-    if (!dirty) return;
-    const t0 = performance.now();
+  function schedule(): void {
+    if (raf !== 0 || timer !== null || destroyed) return;
     // frames arriving late mean the main thread is short of time (the paint of the charts is
     // mostly outside JS, so it is not in drawCostMs): yield to the stream, 2 redraws/s at most
     const lagging = telemetry.arrivalLagS > LAG_YIELD_S;
-    if (t0 - lastDraw < (lagging ? 500 : Math.max(MIN_DRAW_MS, drawCostMs / DRAW_SHARE))) return;
+    const gap = lagging ? 500 : Math.max(MIN_DRAW_MS, drawCostMs / DRAW_SHARE);
+    const wait = lastDraw + gap - performance.now();
+    if (wait <= 0) raf = requestAnimationFrame(draw);
+    else
+      timer = setTimeout(() => {
+        timer = null;
+        schedule();
+      }, wait);
+  }
+
+  function draw(): void {
+    raf = 0;
+    if (!dirty) return;
+    const t0 = performance.now();
     lastDraw = t0;
     dirty = false;
     const points = Math.max(100, Math.floor(width >= 900 ? width / 2 : width)); // one chart's pixel width
-    const a: Record<number, AlignedData> = {};
-    const tq: Record<number, AlignedData> = {};
+    let painted = false;
     for (const [j, r] of rings) {
+      const a = angleCharts[j];
+      const tq = torqueCharts[j];
+      const wantA = a?.onScreen() ?? false;
+      const wantT = tq?.onScreen() ?? false;
+      if (!wantA && !wantT) continue;
       const [x, q, rq, tm, tr] = r.window(windowS, points, [RAD_TO_DEG, RAD_TO_DEG, 1, 1]);
-      a[j] = [x, rq, q];
-      tq[j] = [x, tr, tm];
+      if (wantA) a.draw(x, [rq, q]);
+      if (wantT) tq.draw(x, [tr, tm]);
+      painted = true;
     }
-    angleData = a;
-    torqueData = tq;
-    flushSync(); // the charts' setData now; uPlot paints in the microtasks it queued
-    queueMicrotask(() => {
-      // runs after uPlot's paint microtasks: the whole cost of this redraw (smoothed)
-      drawCostMs = 0.7 * drawCostMs + 0.3 * (performance.now() - t0);
-    });
+    // the end-to-end latency of what the page shows (none when no chart is on screen)
+    if (painted && newest !== null) telemetry.markDrawn(newest.epoch, newest.t);
+    drawCostMs = 0.7 * drawCostMs + 0.3 * (performance.now() - t0);
   }
 
-  /** Called by the first chart after each draw: the end-to-end latency of what it shows. */
-  function drawn(): void {
-    if (newest !== null) telemetry.markDrawn(newest.epoch, newest.t);
+  /** A chart came into view: draw it now, not at the next frame. */
+  function shown(): void {
+    dirty = true;
+    schedule();
   }
 
   onMount(() => {
     const wanted = valid.flatMap(channelsOf);
     unsubscribe = telemetry.onFrame(onFrame, { channels: wanted, maxRows: null });
-    raf = requestAnimationFrame(draw);
   });
   onDestroy(() => {
+    destroyed = true;
     unsubscribe?.();
-    cancelAnimationFrame(raf);
+    if (raf !== 0) cancelAnimationFrame(raf);
+    if (timer !== null) clearTimeout(timer);
   });
 
   const limits = $derived(telemetry.state?.limits ?? null);
@@ -150,28 +169,31 @@
     <p class="note" role="status">No controller attached: nothing to plot.</p>
   {/if}
   <div class="grid" bind:clientWidth={width}>
-    {#each valid as j, i (j)}
+    {#each valid as j (j)}
       <div class="joint">
-        <Chart
+        <LiveChart
+          bind:this={angleCharts[j]}
           title={`${JOINT_TITLE[j]}: angle`}
           series={ANGLE_SERIES}
-          data={angleData[j] ?? empty()}
+          {windowS}
           yLabel="angle (deg)"
           yMinSpan={2}
           height={180}
           bands={angleBands(j)}
-          ondraw={i === 0 ? drawn : undefined}
+          onshow={shown}
         />
       </div>
       <div class="joint">
-        <Chart
+        <LiveChart
+          bind:this={torqueCharts[j]}
           title={`${JOINT_TITLE[j]}: torque`}
           series={TORQUE_SERIES}
-          data={torqueData[j] ?? empty()}
+          {windowS}
           yLabel="torque (N m)"
           yMinSpan={1}
           height={180}
           bands={torqueBands(j)}
+          onshow={shown}
         />
       </div>
     {/each}
