@@ -28,6 +28,7 @@ from sqlalchemy import (
     Float,
     ForeignKey,
     Integer,
+    LargeBinary,
     String,
     Text,
     UniqueConstraint,
@@ -49,6 +50,8 @@ __all__ = [
     "Fit",
     "Patient",
     "Protocol",
+    "RecordingChunk",
+    "RecordingStore",
     "SessionEvent",
     "SessionStatus",
     "StepStatus",
@@ -380,3 +383,44 @@ class Trial(Base):
     recording_complete: Mapped[bool] = mapped_column(Boolean, default=False)
     recording_sha256: Mapped[str | None] = mapped_column(String(64))
     recording_bytes: Mapped[int | None] = mapped_column(BigInteger)
+
+
+class RecordingStore(Base):
+    """A trial's recording as the database holds it (``recordings``; docs/recordings.md).
+
+    ``chunks``/``rows``/``bytes``: what is stored so far; ``sha256`` is the whole file's, known
+    once the recorder has closed it; ``complete`` is True only when every chunk is stored and
+    their bytes put together have that SHA-256. Nothing reads a recording that is not complete
+    as final.
+    """
+
+    __tablename__ = "recordings"
+
+    trial_id: Mapped[str] = mapped_column(
+        ForeignKey("trials.id", ondelete="CASCADE"), primary_key=True
+    )
+    format: Mapped[str] = mapped_column(String(40))
+    chunks: Mapped[int] = mapped_column(Integer, default=0)
+    rows: Mapped[int] = mapped_column(BigInteger, default=0)
+    bytes: Mapped[int] = mapped_column(BigInteger, default=0)
+    sha256: Mapped[str | None] = mapped_column(String(64))
+    complete: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class RecordingChunk(Base):
+    """One stored piece of a recording file (``recording_chunks``): the file's bytes from
+    ``byte_offset`` (an Arrow IPC message or several; the first holds the schema), the
+    ``rows`` samples from ``first_row`` they hold, and their SHA-256."""
+
+    __tablename__ = "recording_chunks"
+
+    trial_id: Mapped[str] = mapped_column(
+        ForeignKey("recordings.trial_id", ondelete="CASCADE"), primary_key=True
+    )
+    seq: Mapped[int] = mapped_column(Integer, primary_key=True)
+    first_row: Mapped[int] = mapped_column(BigInteger)
+    rows: Mapped[int] = mapped_column(Integer)
+    byte_offset: Mapped[int] = mapped_column(BigInteger)
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+    sha256: Mapped[str] = mapped_column(String(64))

@@ -81,6 +81,7 @@ from server.domain import audit
 from server.domain.protocols import check, session_limits, translate
 from server.schemas.protocol import ProtocolBody
 from server.schemas.trial import TrialProgress, TrialPublic
+from server.trials.chunks import ChunkUploader
 from server.trials.disk import (
     LOW_WATER_BYTES,
     OutcomeReserve,
@@ -351,6 +352,10 @@ class TrialManager:
                 trial.id,
                 on_finish=functools.partial(self._finish, trial.id),
                 watch=self._disks_low,
+                # every batch into the database too, off the recorder's thread
+                recording_sink=ChunkUploader(
+                    self.services.db, trial.id, self.data_dir / trial.recording_path
+                ),
             )
             try:
                 runner.start()

@@ -27,6 +27,7 @@ leaves a cut-off last batch, which is dropped and reported).
 from __future__ import annotations
 
 import hashlib
+import io
 import logging
 import os
 import threading
@@ -44,6 +45,7 @@ from controller.control.station import CHANNELS
 
 __all__ = [
     "RECORDED_CHANNELS",
+    "ChunkSink",
     "Recording",
     "RecordingStats",
     "SampleSource",
@@ -80,6 +82,19 @@ RECORDED_CHANNELS: tuple[str, ...] = (
     tuple(f"{g}_q{j}" for g in _GROUPS for j in range(1, 5)) + _SCALARS
 )
 _UNITS = dict(CHANNELS)
+
+
+class ChunkSink(Protocol):
+    """Where the recorder says what it has flushed (:class:`server.trials.chunks.ChunkUploader`:
+    the database copy). Called on the recorder's thread; must not block."""
+
+    def chunk(self, end: int, first_row: int, rows: int) -> None: ...
+
+    def close(self, *, sha256: str, rows: int, size: int) -> None: ...
+
+    def wait(self, timeout_s: float | None = None) -> bool: ...
+
+    def discard(self) -> None: ...
 
 
 class SampleSource(Protocol):
@@ -129,6 +144,7 @@ class RecordingStats:
     bytes: int = 0
     complete: bool = False
     error: str | None = None
+    stored: bool = False  # every chunk is in the database too (with a sink)
 
 
 class TrialRecorder:
@@ -154,6 +170,10 @@ class TrialRecorder:
         ``on_error(exc)``: called on the recorder's thread the moment a drain or a write fails
         (a full disk: ``OSError`` ENOSPC), before the file is closed; the trial stops its
         program there. The recorder then finishes, with ``stats.error`` saying why.
+    sink : ChunkSink, optional
+        Told of every flushed batch and of the closed file (the database copy of the recording,
+        :mod:`server.trials.chunks`). With a sink, ``stats.complete`` is True only once the sink
+        says every chunk is stored (waiting at most ``sink_wait_s`` at the end).
     """
 
     def __init__(
@@ -167,6 +187,8 @@ class TrialRecorder:
         period_s: float = 0.05,
         batch_samples: int = 500,
         on_error: Callable[[BaseException], None] | None = None,
+        sink: ChunkSink | None = None,
+        sink_wait_s: float = 5.0,
     ) -> None:
         names = tuple(source.channel_names)
         missing = [c for c in RECORDED_CHANNELS if c not in names]
@@ -181,6 +203,8 @@ class TrialRecorder:
         self._last_tick = int(start_after_tick)
         self._stop_when = stop_when
         self._on_error = on_error
+        self._sink = sink
+        self._sink_wait_s = float(sink_wait_s)
         self._period_s = float(period_s)
         self._batch_samples = int(batch_samples)
         self._pending_ticks: list[np.ndarray] = []
@@ -203,6 +227,8 @@ class TrialRecorder:
         # stream, not an empty file.
         self._writer.write_batch(pa.RecordBatch.from_pylist([], schema=self._schema))
         self._file.flush()
+        if self._sink is not None:
+            self._sink.chunk(self._file.tell(), 0, 0)
 
     # -- running ------------------------------------------------------------------------
     def start(self) -> TrialRecorder:
@@ -268,6 +294,8 @@ class TrialRecorder:
         self._writer.write_batch(pa.record_batch(cols, schema=self._schema))
         self._file.flush()  # in the OS after every batch: a killed process loses nothing more
         st = self.stats
+        if self._sink is not None:  # the database copy follows, off this thread
+            self._sink.chunk(self._file.tell(), st.samples, int(ticks.size))
         if st.first_tick is None:
             st.first_tick = int(ticks[0])
         st.last_tick = int(ticks[-1])
@@ -304,6 +332,16 @@ class TrialRecorder:
                     self.stats.bytes = self.path.stat().st_size
                     self.stats.sha256 = sha256_file(self.path)
                     self.stats.complete = self.stats.error is None
+                    sink = self._sink
+                    if sink is not None:
+                        sink.close(
+                            sha256=self.stats.sha256, rows=self.stats.samples, size=self.stats.bytes
+                        )
+            # Complete only when the database holds it too (the sink goes on trying after
+            # this; it marks the trial complete when it is done).
+            if self._sink is not None and self.stats.complete:
+                self.stats.stored = self._sink.wait(self._sink_wait_s)
+                self.stats.complete = self.stats.stored
         except Exception as exc:  # the file could not be closed: say so, and end anyway
             log.exception("recorder %s could not finish its file", self.trial_id)
             if self.stats.error is None:
@@ -342,12 +380,20 @@ class Recording:
         return np.column_stack([self.channels[f"{name}_q{j}"] for j in range(1, 5)])
 
 
-def read_recording(path: str | os.PathLike[str]) -> Recording:
-    """Read a trial recording, also one whose writer was killed mid-batch."""
-    p = Path(path)
+def read_recording(path: str | os.PathLike[str] | bytes, *, name: str = "") -> Recording:
+    """Read a trial recording, also one whose writer was killed mid-batch.
+
+    ``path`` is a file, or the recording's bytes (the database's chunks put together; ``name``
+    then says where they are from, in errors)."""
+    if isinstance(path, bytes):
+        p = Path(name or "<recording bytes>")
+        opened: Any = io.BytesIO(path)
+    else:
+        p = Path(path)
+        opened = open(p, "rb")  # noqa: SIM115 - closed by the with below
     batches: list[pa.RecordBatch] = []
     truncated = False
-    with open(p, "rb") as f:
+    with opened as f:
         try:
             reader = ipc.open_stream(f)
         except (pa.ArrowInvalid, OSError) as exc:

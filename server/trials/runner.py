@@ -44,7 +44,7 @@ from controller.protocols.protocol import CompiledProgram
 from controller.rt.link import Ack, LinkClient
 from server.db.models import TrialStatus
 from server.trials.disk import disk_full_text, is_disk_full
-from server.trials.recording import RecordingStats, TrialRecorder
+from server.trials.recording import ChunkSink, RecordingStats, TrialRecorder
 
 __all__ = [
     "FOLLOW_GRACE_S",
@@ -110,8 +110,10 @@ class TrialRunner:
         on_finish: Callable[[TrialResult], None] | None = None,
         command_timeout_s: float = 1.0,
         watch: Callable[[], str | None] | None = None,
+        recording_sink: ChunkSink | None = None,
     ) -> None:
         self.client = client
+        self.recording_sink = recording_sink  # the database copy (server.trials.chunks)
         self.send = send
         self.program = program
         self.limits = limits
@@ -184,6 +186,7 @@ class TrialRunner:
                 start_after_tick=self.started_tick,
                 stop_when=self._program_over,
                 on_error=self._recording_failed,
+                sink=self.recording_sink,
             )
             self._command(CommandKind.START)
             self._start_seen_tick = self.client.controller_tick
@@ -202,6 +205,8 @@ class TrialRunner:
     def _back_to_idle(self) -> None:
         with contextlib.suppress(Exception):  # the controller may be gone; nothing to undo
             self.send(CommandKind.STOP, [], self.timeout_s)
+        if self.recording_sink is not None:
+            self.recording_sink.discard()
         if self.recorder is not None:
             self.recorder.stop()
             self.recording_path.unlink(missing_ok=True)
