@@ -559,7 +559,8 @@ def _export(args: argparse.Namespace) -> int:
     for m in result.missing_recordings:
         sys.stderr.write(
             f"limpact: warning: the recording of trial {m.trial_id} ({m.recording_path}) is "
-            "not in the data directory; its trial is exported without it\n"
+            "not in the data directory and not complete in the database; its trial is exported "
+            "without it (the archive is incomplete: its manifest lists it as missing)\n"
         )
     if not result.source_chain_ok:
         sys.stderr.write(

@@ -120,7 +120,7 @@ class ExportTrial:
 
     run: int
     task: str
-    recording_path: Path
+    recording_path: Path | bytes  # the file, or its bytes (from the database's chunks)
     events: Sequence[tuple[float, float, str]] = ()  # (onset_s, duration_s, trial_type)
     metadata: dict[str, Any] = field(default_factory=dict)
     task_description: str = ""
@@ -315,7 +315,7 @@ def export_session(
         put_json(zf, SESSION_JSON, session_metadata)
         for k, trial in enumerate(trials):
             say(k / total, f"trial {trial.run}: reading the recording")
-            rec = read_recording(trial.recording_path)
+            rec = read_recording(trial.recording_path, name=f"the recording of run {trial.run}")
             task = bids_label(trial.task)
             stem = f"{sub}_{ses}_task-{task}_tracksys-{TRACKING_SYSTEM}_run-{trial.run}"
             base = f"{sub}/{ses}/motion/{stem}"

@@ -1,9 +1,15 @@
 """A session's export: gather its record and trials from the database, write the bundle
 (:func:`server.exports.bids.export_session`), audit it.
 
-Trials without a readable recording (refused, or lost) or with an empty one (BIDS allows no
-empty data file) are left out of the bundle and listed in ``sourcedata/session.json`` with
-their status and reason. Event onsets are shifted to the recording's time: the recording
+Each trial's recording is read from this server's data directory if it is there and intact,
+else from the database's chunks (:func:`server.trials.chunks.locate_recording`), so any station
+of the installation exports every recording of the session; ``sourcedata/session.json`` lists
+each with its SHA-256 (the recording station's), its size and where it was read from. An export
+that could not include a recording is refused (409 naming the trial and its state): a trial
+still running, a recording complete neither here nor in the database, or a stored chunk whose
+checksum does not match (named). Trials refused at their start (no recording ever) or with an
+empty or unreadable one (BIDS allows no empty data file) are listed there with the reason, not
+exported. Event onsets are shifted to the recording's time: the recording
 starts when the trial is armed, the program a few ticks later, at the first RUNNING sample.
 ``session.json`` also names the audit chain's head (seq, hash, time) as the export read it, an
 anchor of the chain kept wherever the bundle goes. The dataset's Authors are the session's
@@ -36,6 +42,11 @@ from server.db.models import (
 )
 from server.domain import audit
 from server.exports.bids import ExportTrial, bids_label, export_session
+from server.trials.chunks import (
+    RecordingCorruptError,
+    RecordingUnavailableError,
+    locate_recording,
+)
 from server.trials.recording import read_recording
 
 if TYPE_CHECKING:  # the services are above the exports; only the type is needed here
@@ -44,7 +55,7 @@ if TYPE_CHECKING:  # the services are above the exports; only the type is needed
 __all__ = ["export_session_bundle"]
 
 
-def _program_offset_s(path: Path) -> float | None:
+def _program_offset_s(path: Path | bytes) -> float | None:
     """Time from the recording's first sample to the program's first (RUNNING) sample; None
     for a recording without samples."""
     rec = read_recording(path)
@@ -153,31 +164,49 @@ def export_session_bundle(
                 "recording_sha256": t.recording_sha256,
                 "in_bundle": False,
             }
-            path = data_dir / t.recording_path if t.recording_path else None
-            if path is not None and path.exists():
-                try:
-                    offset = _program_offset_s(path)
-                except Exception as exc:  # unreadable: listed, not exported
-                    offset = None
-                    meta["export_error"] = f"the recording cannot be read: {exc}"
-                else:
-                    if offset is None:  # empty: listed, not exported (BIDS's EMPTY_FILE)
-                        meta["export_error"] = "the recording has no samples"
-                if offset is not None:
-                    meta["in_bundle"] = True
-                    export_trials.append(
-                        ExportTrial(
-                            run=t.run,
-                            task=p.name if p else "trial",
-                            recording_path=path,
-                            events=[
-                                (offset + e["onset_s"], e["duration_s"], e["label"])
-                                for e in (t.events or [])
-                            ],
-                            metadata=meta,
-                            task_description=_task_description(p),
-                        )
+            # the local file if intact, else the database's chunks (any station can export);
+            # a recording complete nowhere refuses the export: it would not be final
+            try:
+                located = locate_recording(s, data_dir, t)
+            except RecordingCorruptError as exc:
+                raise ConflictError(f"the session cannot be exported: {exc}") from None
+            except RecordingUnavailableError as exc:
+                if not t.recording_path:  # refused at its start: nothing was ever recorded
+                    meta["export_error"] = str(exc)
+                    trial_meta.append(meta)
+                    continue
+                raise ConflictError(
+                    f"the session cannot be exported: {exc}; export it from the station that "
+                    "recorded it, or once its recording is complete"
+                ) from None
+            source = located.path if located.path is not None else located.data
+            assert source is not None
+            meta["recording_source"] = located.source
+            meta["recording_bytes"] = located.size
+            meta["recording_sha256_verified"] = located.sha256 is not None
+            try:
+                offset = _program_offset_s(source)
+            except Exception as exc:  # unreadable: listed, not exported
+                offset = None
+                meta["export_error"] = f"the recording cannot be read: {exc}"
+            else:
+                if offset is None:  # empty: listed, not exported (BIDS's EMPTY_FILE)
+                    meta["export_error"] = "the recording has no samples"
+            if offset is not None:
+                meta["in_bundle"] = True
+                export_trials.append(
+                    ExportTrial(
+                        run=t.run,
+                        task=p.name if p else "trial",
+                        recording_path=source,
+                        events=[
+                            (offset + e["onset_s"], e["duration_s"], e["label"])
+                            for e in (t.events or [])
+                        ],
+                        metadata=meta,
+                        task_description=_task_description(p),
                     )
+                )
             trial_meta.append(meta)
         metadata = {
             "session": {

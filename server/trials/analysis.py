@@ -46,6 +46,7 @@ from scipy import signal as sps
 from controller.design.identify import FrequencyResponse, bandwidths
 from controller.device import DT_S, N_JOINTS
 from controller.protocols.protocol import Block, BlockKind, Protocol
+from server.trials.chunks import LocatedRecording
 from server.trials.recording import RECORDED_CHANNELS, Recording, read_recording
 
 __all__ = [
@@ -90,7 +91,11 @@ class _Key:
     mtime_ns: int
 
 
-def _key(path: Path) -> _Key:
+def _key(path: Path | LocatedRecording) -> _Key:
+    if isinstance(path, LocatedRecording):
+        if path.path is None:  # the database's bytes: they are known by their checksum
+            return _Key(f"db:{path.trial_id}:{path.sha256}", path.size, 0)
+        path = path.path
     st = path.stat()
     return _Key(str(path), st.st_size, st.st_mtime_ns)
 
@@ -127,13 +132,14 @@ _RECORDINGS = _Lru(max_bytes=256 * 1024 * 1024, max_items=4)
 _ANALYSES = _Lru(max_bytes=64 * 1024 * 1024, max_items=64)
 
 
-def cached_recording(path: str | os.PathLike[str]) -> Recording:
-    """The recording at ``path``, read once while its file stays the same."""
-    p = Path(path)
+def cached_recording(path: str | os.PathLike[str] | LocatedRecording) -> Recording:
+    """The recording at ``path`` (or located in the database), read once while its file (or
+    its checksum) stays the same."""
+    p = path if isinstance(path, LocatedRecording) else Path(path)
     key = _key(p)
     rec: Recording | None = _RECORDINGS.get(key)
     if rec is None:
-        rec = read_recording(p)
+        rec = p.read() if isinstance(p, LocatedRecording) else read_recording(p)
         size = sum(a.nbytes for a in rec.channels.values()) + rec.ticks.nbytes
         _RECORDINGS.put(key, rec, size)
     return rec
@@ -448,7 +454,7 @@ def _tracking(rec: Recording, rows: np.ndarray, protocol: Protocol) -> list[dict
 
 # ---------------------------------------------------------------------- analysis
 def analyse(
-    path: str | os.PathLike[str],
+    path: str | os.PathLike[str] | LocatedRecording,
     *,
     trial_id: str,
     protocol: Protocol,
@@ -457,7 +463,7 @@ def analyse(
     events: list[dict[str, Any]],
 ) -> dict[str, Any]:
     """The analysis of a trial's recording (see the module docstring); cached per file."""
-    p = Path(path)
+    p = path if isinstance(path, LocatedRecording) else Path(path)
     key = _key(p)
     hit: dict[str, Any] | None = _ANALYSES.get(key)
     if hit is not None and hit["trial_id"] == trial_id:

@@ -5,7 +5,6 @@ Viewers and up read them."""
 from __future__ import annotations
 
 import uuid
-from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Literal
 
 from fastapi import Query
@@ -22,6 +21,7 @@ from server.schemas.protocol import ProtocolBody
 from server.schemas.results import TrialAnalysisPublic, TrialSignals
 from server.schemas.trial import TrialsPublic
 from server.trials import analysis
+from server.trials.chunks import LocatedRecording, RecordingUnavailableError, locate_recording
 from server.trials.manager import trial_public
 
 __all__ = ["router"]
@@ -34,25 +34,22 @@ else:
     _Status = Literal[tuple(TrialStatus)]
 
 
-def _recording(services: ServicesDep, t: Trial) -> Path:
-    """The file of a finished trial's recording; 409 saying why there is none."""
+def _recording(services: ServicesDep, session: SessionDep, t: Trial) -> LocatedRecording:
+    """A finished trial's recording: this server's file if intact, else the database's chunks
+    (any station reads any trial); 409 saying why there is none."""
     if t.status in UNFINISHED:
         raise ConflictError(f"trial {t.id} is {t.status}: its results are there once it has ended")
-    if not t.recording_path:
-        raise ConflictError(f"trial {t.id} ({t.status}: {t.reason}) has no recording")
-    path = Path(services.settings.data_dir) / t.recording_path
-    if not path.is_file():
-        raise ConflictError(
-            f"the recording of trial {t.id} ({t.status}: {t.reason}) is not on this server's "
-            f"disk ({t.recording_path})"
-        )
     try:
-        rec = analysis.cached_recording(path)
+        located = locate_recording(session, services.settings.data_dir, t)
+    except RecordingUnavailableError as exc:
+        raise ConflictError(str(exc)) from None
+    try:
+        rec = analysis.cached_recording(located)
     except ValueError as exc:  # not a readable recording
         raise ConflictError(f"the recording of trial {t.id} cannot be read: {exc}") from None
     if rec.n_samples == 0:
         raise ConflictError(f"trial {t.id} ({t.status}: {t.reason}) recorded no samples")
-    return path
+    return located
 
 
 @router.get(
@@ -105,7 +102,7 @@ def trial_signals(
     max_points: Annotated[int, Query(ge=10, le=20_000)] = 2000,
 ) -> TrialSignals:
     t = crud.get_trial(session=session, trial_id=str(trial_id))
-    path = _recording(services, t)
+    path = _recording(services, session, t)
     names = [c.strip() for c in (channels or "").split(",") if c.strip()]
     try:
         got = analysis.signals(
@@ -132,7 +129,7 @@ def trial_analysis(
     trial_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> TrialAnalysisPublic:
     t = crud.get_trial(session=session, trial_id=str(trial_id))
-    path = _recording(services, t)
+    path = _recording(services, session, t)
     row = crud.trial_protocol(session=session, trial=t)
     protocol, _problems = to_protocol(ProtocolBody.model_validate(row.body))
     got = analysis.analyse(

@@ -7,7 +7,11 @@ recordings to one zip file (``limpact export``; the format is in
   their steps, events and trials, the protocols those trials ran, the users any of these rows
   name, and the audit rows whose target is one of the exported objects. A recording whose bytes
   do not match its trial's ``recording_sha256`` stops the export (such an archive could not be
-  imported); a recording file that is not there is listed in the manifest. The archive is
+  imported). A recording not in this data directory (or not intact there) is taken from the
+  database's chunks (:mod:`server.trials.chunks`, each checked: a bad one stops the export,
+  naming the trial and the chunk); one complete in neither, or of a trial still running, is
+  listed in the manifest's ``missing_recordings`` (the archive is then incomplete, and
+  ``limpact export`` says so). The archive is
   written next to its final name and renamed when complete, mode 0600; the export is audited
   (``database.export``) with the counts and the archive's SHA-256.
 * **Users** travel without their password hashes (an archive is a file that travels; a hash in
@@ -22,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import hashlib
+import io
 import json
 import os
 import re
@@ -73,6 +78,7 @@ from server.exports.portable.manifest import (
     _no_progress,
     _table,
 )
+from server.trials.chunks import RecordingCorruptError, RecordingUnavailableError, read_stored
 from server.trials.recording import sha256_file
 
 __all__ = [
@@ -335,7 +341,7 @@ def _write_archive(
             report(Progress("exporting", name, n, n if keep_audit else total, "rows"))
             members[_member(name)] = w.info()
             counts[name] = n
-        recordings, missing = _write_recordings(zf, data_dir, trials, created, report)
+        recordings, missing = _write_recordings(zf, data_dir, trials, created, report, session)
         for r in recordings:
             members[r.member] = MemberInfo(sha256=r.sha256, bytes=r.bytes)
         check = audit.verify(session=session, key=key)
@@ -375,27 +381,41 @@ def _write_recordings(
     trials: list[tuple[str, str, str | None]],
     created: dt.datetime,
     report: ProgressFn,
+    session: Session,
 ) -> tuple[list[RecordingInfo], list[MissingRecording]]:
-    present: list[tuple[str, str, str | None, Path, int]] = []
+    present: list[tuple[str, str, str | None, Path | bytes, int]] = []
     missing: list[MissingRecording] = []
     for trial_id, rel, expected in trials:
         if not rel:
             continue  # the trial was refused before it recorded anything
         src = data_dir / rel
-        if src.is_file():
+        if src.is_file() and (expected is None or sha256_file(src) == expected):
             present.append((trial_id, rel, expected, src, src.stat().st_size))
-        else:
-            missing.append(MissingRecording(trial_id=trial_id, recording_path=rel))
+            continue
+        try:  # not here (another station recorded it, or this disk lost it): the database's
+            blob = read_stored(session, trial_id, expected_sha256=expected)
+        except RecordingCorruptError as exc:
+            raise PortableError(str(exc)) from None
+        except RecordingUnavailableError:
+            if src.is_file():  # not intact, and no good copy elsewhere: the check below says so
+                present.append((trial_id, rel, expected, src, src.stat().st_size))
+            else:
+                missing.append(MissingRecording(trial_id=trial_id, recording_path=rel))
+            continue
+        present.append((trial_id, rel, expected, blob, len(blob)))
     total = sum(p[4] for p in present)
     done = 0
     last_report = 0
     out: list[RecordingInfo] = []
     report(Progress("exporting", "recordings", 0, total, "bytes"))
-    for trial_id, rel, expected, src, _size in present:
+    for trial_id, rel, expected, source, _size in present:
         member = _recording_member(trial_id, rel)
         # Recordings are zstd-compressed already: stored, not deflated again.
         info = _zipinfo(member, created, zipfile.ZIP_STORED)
-        with open(src, "rb") as fin, zf.open(info, "w", force_zip64=True) as f:
+        opened: IO[bytes] = (
+            io.BytesIO(source) if isinstance(source, bytes) else open(source, "rb")  # noqa: SIM115
+        )
+        with opened as fin, zf.open(info, "w", force_zip64=True) as f:
             w = _HashingWriter(f)
             for chunk in _chunks(fin):
                 w.write(chunk)

@@ -25,13 +25,17 @@ from tests.server.live import LiveServer, prbs_protocol, wait_for
 def _run_trial(a: LiveServer, sid: str, protocol_id: str) -> dict[str, Any]:
     trial = a.start_trial(sid, protocol_id)
     done: dict[str, Any] = wait_for(
-        lambda: (t := a.api().get(f"/trials/{trial['id']}").json())["status"]
-        not in ("starting", "running")
-        and t,
+        lambda: (
+            (t := a.api().get(f"/trials/{trial['id']}").json())["status"]
+            not in ("starting", "running")
+            and t
+        ),
         60.0,
         "the trial's end",
     )
-    assert done["status"] == "completed", done
+    # a PRBS on a loaded machine may trip; its recording is exported all the same
+    assert done["status"] in ("completed", "tripped"), (done["status"], done["reason"])
+    assert done["recording_sha256"], done
     return done
 
 
