@@ -71,6 +71,7 @@ from server.station.monitor import (
     take_station_lock,
 )
 from server.station.supervisor import ControllerSupervisor, RestartRefusedError
+from server.trials.chunks import catch_up
 from server.trials.dryruns import DryRunCache, DryRunner, dry_run_for
 from server.trials.manager import TrialManager
 from server.trials.recovery import recover
@@ -664,6 +665,10 @@ def build_services(
         # controller of a server that is alive (server/station/monitor.py, take_station_lock).
         station_lock = take_station_lock(settings.station, settings.data_dir)
         _recover_trials(services)
+        # recordings of this disk the database lacks (server/trials/chunks.py), off the start
+        threading.Thread(
+            target=catch_up, args=(db, settings.data_dir), name="chunks-catch-up", daemon=True
+        ).start()
         services.monitor = StationMonitor(settings.station, station_lock=station_lock)
         services.trials = TrialManager(services)
     if controller_command is not None:

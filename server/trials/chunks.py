@@ -46,6 +46,7 @@ __all__ = [
     "LocatedRecording",
     "RecordingCorruptError",
     "RecordingUnavailableError",
+    "catch_up",
     "locate_recording",
     "read_stored",
     "store_file",
@@ -394,6 +395,37 @@ def store_file(db: Database, trial_id: str, path: str | Path, sha256: str | None
     if up.done.is_set():
         _mark_trial_complete(db, trial_id, got)
     return up.done.is_set()
+
+
+def catch_up(db: Database, data_dir: str | Path) -> list[str]:
+    """Store in the database what is missing of every ended trial's recording whose file is in
+    this data directory (run at start, after recovery: a server killed while it uploaded, or
+    a database that was away); returns the trials now complete there. A file that does not
+    have its trial's checksum is left alone (logged)."""
+    with db.reader() as s:
+        rows = s.execute(
+            select(Trial.id, Trial.recording_path, Trial.recording_sha256)
+            .outerjoin(RecordingStore, RecordingStore.trial_id == Trial.id)
+            .where(
+                Trial.status.not_in([str(u) for u in UNFINISHED]),
+                Trial.recording_path != "",
+                Trial.recording_sha256.is_not(None),
+                (RecordingStore.trial_id.is_(None)) | (RecordingStore.complete.is_(False)),
+            )
+        ).all()
+    done = []
+    for trial_id, rel, sha in rows:
+        file = Path(data_dir) / rel
+        if not file.is_file():
+            continue  # another station's, or lost here: nothing to add from this disk
+        try:
+            if store_file(db, trial_id, file, sha):
+                done.append(trial_id)
+        except Exception as exc:
+            log.error("the recording of trial %s is not stored in the database: %s", trial_id, exc)
+    if done:
+        log.warning("stored the recordings of %d trial(s) in the database at start", len(done))
+    return done
 
 
 # ------------------------------------------------------------------------------ reading

@@ -87,11 +87,12 @@ def test_an_export_from_another_station_holds_every_recording_of_the_session(
 
     # a chunk changed in the database: the export fails and says which
     with psycopg.connect(pg_database.replace("postgresql+psycopg", "postgresql")) as conn:
-        conn.execute(
-            "UPDATE recording_chunks SET payload = overlay(payload placing '\\x00'::bytea "
-            "from 40 for 1) WHERE trial_id = %s AND seq = 1",
+        changed = conn.execute(
+            "UPDATE recording_chunks SET payload = set_byte(payload, 40, get_byte(payload, 40) # 1)"
+            " WHERE trial_id = %s AND seq = 1",
             (first,),
-        )
+        ).rowcount
+    assert changed == 1
     r = b.api().post(f"/sessions/{sid}/export", json={})
     assert r.status_code == 409, r.text
     assert first in r.text and "chunk 1" in r.text, r.text

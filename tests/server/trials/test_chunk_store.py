@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +23,12 @@ from sqlalchemy.exc import OperationalError
 from controller.control.station import CHANNELS
 from server.db.engine import Database
 from server.db.models import RecordingChunk, RecordingStore, Trial
+from server.exports.portable import PortableError, export_archive
 from server.trials.chunks import (
     ChunkUploader,
     RecordingCorruptError,
     RecordingUnavailableError,
+    catch_up,
     locate_recording,
     read_stored,
     store_file,
@@ -244,3 +247,44 @@ def test_a_changed_local_file_is_not_used_and_store_file_catches_up(api: Api) ->
     assert got.source == "database" and got.data == original
     with pytest.raises(ValueError, match="not the trial"):
         store_file(db, t.id, rec.path, sha)
+
+
+def test_catch_up_at_start_stores_this_disks_recordings(api: Api) -> None:
+    db = api.services.db
+    data = Path(api.services.settings.data_dir)
+    t = _trial(api)
+    rec = _record(api, t, 900)  # a server killed before its uploader was done
+    assert catch_up(db, data) == []  # still running: nothing final to store
+    _end(api, t, rec.stats.sha256 or "")
+    assert catch_up(db, data) == [t.id]
+    assert catch_up(db, data) == []
+    with db.reader() as s:
+        assert read_stored(s, t.id) == rec.path.read_bytes()
+
+
+def test_limpact_export_takes_a_recording_this_disk_lost_from_the_database(
+    api: Api, tmp_path: Path
+) -> None:
+    db = api.services.db
+    data = Path(api.services.settings.data_dir)
+    t = _trial(api)
+    up = ChunkUploader(db, t.id, data / t.recording_path)
+    rec = _record(api, t, 800, sink=up)
+    sha = rec.stats.sha256 or ""
+    _end(api, t, sha)
+    original = rec.path.read_bytes()
+    rec.path.unlink()
+    result = export_archive(
+        db=db, key=api.services.audit_key, data_dir=data, out=tmp_path / "a.zip"
+    )
+    assert result.recordings == 1 and not result.missing_recordings
+    with zipfile.ZipFile(tmp_path / "a.zip") as zf:
+        assert zf.read(f"recordings/{t.id}.arrows") == original
+    with db.writer() as s:  # a chunk changed: the export stops, naming the trial and chunk
+        c = s.get(RecordingChunk, (t.id, 1))
+        assert c is not None
+        c.payload = bytes([c.payload[0] ^ 1]) + c.payload[1:]
+        s.commit()
+    with pytest.raises(PortableError, match=f"chunk 1 of the recording of trial {t.id}"):
+        export_archive(db=db, key=api.services.audit_key, data_dir=data, out=tmp_path / "b.zip")
+    assert sha256_file(tmp_path / "a.zip")
