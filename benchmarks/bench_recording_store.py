@@ -99,7 +99,7 @@ def measure(url: str, block: np.ndarray, seconds: float, work: Path) -> dict[str
         path = work / f"{db.dialect}.arrows"
         total = round(seconds * 1000)
         # 1. a trial's recording as it is made: drains of 50 samples, batches of 500, uploaded
-        up = ChunkUploader(db, tid, path)
+        up = ChunkUploader(db, tid, path, outcome_wait_s=0.0)
         sink = _TimedSink(up)
         source = TiledSource(block, total)
         rec = TrialRecorder(source, path, tid, sink=sink, sink_wait_s=60.0)
@@ -108,6 +108,14 @@ def measure(url: str, block: np.ndarray, seconds: float, work: Path) -> dict[str
         stats = rec.stop(timeout_s=60.0)
         assert stats.complete and stats.stored, stats
         size = path.stat().st_size
+        table_bytes = None
+        if db.dialect == "postgresql":
+            with db.reader() as s:
+                table_bytes = int(
+                    s.execute(
+                        text("SELECT pg_total_relation_size('recording_chunks')")
+                    ).scalar_one()
+                )
         # 2. the same chunks again, one per transaction, as a trial at real time writes them
         #    (a batch every 0.5 s: the uploader finds one chunk waiting each time)
         with db.writer() as s:
@@ -123,7 +131,7 @@ def measure(url: str, block: np.ndarray, seconds: float, work: Path) -> dict[str
             ]
             s.execute(text("DELETE FROM recording_chunks"))
             s.commit()
-        one = ChunkUploader(db, tid, path)
+        one = ChunkUploader(db, tid, path, outcome_wait_s=0.0)
         write_s: list[float] = []
         for c in layout:
             t0 = time.perf_counter()
@@ -131,14 +139,6 @@ def measure(url: str, block: np.ndarray, seconds: float, work: Path) -> dict[str
             write_s.append(time.perf_counter() - t0)
         data = path.read_bytes()
         assert hashlib.sha256(data).hexdigest() == stats.sha256
-        table_bytes = None
-        if db.dialect == "postgresql":
-            with db.reader() as s:
-                table_bytes = int(
-                    s.execute(
-                        text("SELECT pg_total_relation_size('recording_chunks')")
-                    ).scalar_one()
-                )
         return {
             "dialect": db.dialect,
             "seconds": seconds,
