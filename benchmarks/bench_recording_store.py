@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
+import importlib
 import json
 import os
 import sys
@@ -169,11 +170,13 @@ def _postgres() -> Iterator[str | None]:
     if url:
         yield url
         return
-    try:
-        from tests.server.conftest import PG, ThrowawayPostgres, new_postgres_database
+    try:  # the test suite's throwaway cluster (tests/server/conftest.py)
+        conftest: Any = importlib.import_module("tests.server.conftest")
     except ImportError:
         yield None
         return
+    PG, ThrowawayPostgres = conftest.PG, conftest.ThrowawayPostgres
+    new_postgres_database = conftest.new_postgres_database
     if PG.kind != "throwaway" or PG.bindir is None:
         yield None
         return

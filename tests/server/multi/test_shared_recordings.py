@@ -36,6 +36,9 @@ def _run_trial(a: LiveServer, sid: str, protocol_id: str) -> dict[str, Any]:
     # a PRBS on a loaded machine may trip; its recording is exported all the same
     assert done["status"] in ("completed", "tripped"), (done["status"], done["reason"])
     assert done["recording_sha256"], done
+    # the database copy is made by the server, beside the recording: nothing is lost for it,
+    # and the trial says complete only once the database has it all
+    assert done["lost_samples"] == 0, done
     return done
 
 
@@ -59,6 +62,8 @@ def test_an_export_from_another_station_holds_every_recording_of_the_session(
     trials = [_run_trial(a, sid, protocol["id"]) for _ in range(2)]
     sums = {t["id"]: t["recording_sha256"] for t in trials}
     assert all(sums.values()), trials
+    complete = [a.api().get(f"/trials/{t['id']}").json()["recording_complete"] for t in trials]
+    assert complete == [True, True], complete
 
     r = b.api().post(f"/sessions/{sid}/export", json={})
     assert r.status_code == 200, r.text
