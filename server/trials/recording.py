@@ -21,7 +21,10 @@ ring lost (0 in a normal run: the ring holds 16 s and the recorder drains it eve
 the end writes a SHA-256 of the file. Samples are drained every 50 ms and written in batches of
 half a second, so a killed server loses at most the last half second of a running trial.
 :func:`read_recording` reads a file back, complete or cut short (a writer killed mid-batch
-leaves a cut-off last batch, which is dropped and reported).
+leaves a cut-off last batch, which is dropped and reported), or the same bytes put together from
+the database. A recorder given a :class:`ChunkSink` (:class:`server.trials.chunks.ChunkUploader`)
+tells it of every flushed batch, so that the database holds a copy of the file as it grows
+(docs/recordings.md); the file is always written first.
 """
 
 from __future__ import annotations
