@@ -20,9 +20,14 @@ commands, and what a command needs (FastAPI, SQLAlchemy, pydantic) is imported w
     limpact import FILE.zip                               (into an empty installation)
 
 Every command honours ``--data-dir`` and ``LIMPACT_DATA_DIR`` (default ``./var``);
-``LIMPACT_DATABASE_URL`` overrides where the database is. Bad arguments give one line naming the
+``--database-url`` or ``LIMPACT_DATABASE_URL`` overrides where the database is. Every command
+checks its key against the installation's (docs/installation.md): a key that differs, or a
+missing key for a database that has one, is refused in one line (``limpact: refused: ...``,
+exit 2) before anything is written, and only ``serve`` (on an empty database) or a command on
+the data directory's own SQLite file makes a key. Bad arguments give one line naming the
 value and what is allowed, and exit code 2; so does ``serve`` on a port in use, before anything
-starts. ``serve`` prints one line on stdout once the console is ready (the readiness of
+starts. Any other start error is one line too (exit 1; ``LIMPACT_TRACEBACK=1`` shows the
+traceback). ``serve`` prints one line on stdout once the console is ready (the readiness of
 ``GET /api/v1/health/ready``), with the URL to open. ``audit verify`` exits 1 when the chain is
 broken, its tail was cut or rewritten behind an anchor, or an anchor line does not verify; with
 no anchor it warns on stderr (exit 0, or 1 with ``--require-anchor``).
@@ -36,6 +41,7 @@ import argparse
 import contextlib
 import getpass
 import logging
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -60,6 +66,13 @@ def _add_data_dir(p: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         help="database, secret and recordings (default $LIMPACT_DATA_DIR or ./var)",
+    )
+    p.add_argument(
+        "--database-url",
+        default=None,
+        metavar="URL",
+        help="the database (default $LIMPACT_DATABASE_URL, else the data directory's SQLite "
+        "file); a shared database needs the installation's key (docs/installation.md)",
     )
 
 
@@ -165,7 +178,16 @@ def _settings(args: argparse.Namespace) -> object:
         overrides["data_dir"] = args.data_dir
     if getattr(args, "no_viewer", False):
         overrides["viewer"] = False
-    for name in ("host", "port", "backend", "station", "controller_command", "tls_cert", "tls_key"):
+    for name in (
+        "host",
+        "port",
+        "backend",
+        "station",
+        "controller_command",
+        "tls_cert",
+        "tls_key",
+        "database_url",
+    ):
         value = getattr(args, name, None)
         if value is not None:
             overrides[name] = value
@@ -265,8 +287,10 @@ def _serve(args: argparse.Namespace) -> int:
 
     from server.api.http_protocol import CoalescingHttpToolsProtocol
     from server.api.routes.health import readiness
-    from server.app import create_app, default_controller_command
+    from server.app import build_services, create_app, default_controller_command
     from server.crud.users import bootstrap_admin
+    from server.db.migrate import installation_lock
+    from server.domain.installation import SHOWN_DIGITS, key_fingerprint
 
     _raise_open_file_limit()
     logging.basicConfig(
@@ -278,9 +302,19 @@ def _serve(args: argparse.Namespace) -> int:
         if tls_file is not None and not tls_file.is_file():
             raise ValueError(f"TLS file {str(tls_file)!r} does not exist; allowed: a PEM file")
     command = None if args.no_controller else default_controller_command(settings)
-    app = create_app(settings, controller_command=command)
-    services = app.state.services
-    with services.db.writer() as session:
+    had_key = settings.secret_exists()
+    # The first server of an empty installation may make its key (docs/installation.md).
+    services = build_services(settings, controller_command=command, create_key=True)
+    app = create_app(settings, services=services)
+    if not had_key and not settings.own_database:
+        shown = key_fingerprint(settings.secret(create=False))[:SHOWN_DIGITS]
+        print(
+            f"First start of this installation: made its key {settings.secret_file} "
+            f"(fingerprint {shown}); give every other station this key (docs/installation.md)",
+            flush=True,
+        )
+    # Under the start-up lock, re-checked: servers starting at once make one first admin.
+    with installation_lock(services.db.engine), services.db.writer() as session:
         password = bootstrap_admin(
             session=session, passwords=services.passwords, key=services.audit_key
         )
@@ -523,22 +557,23 @@ def _counts(counts: dict[str, int]) -> str:
 def _open_data(args: argparse.Namespace) -> tuple[Path, Database, bytes]:
     """The data directory, the (migrated) database and the audit key, without the rest of
     the services: no built-in protocols stored and no trial recovery, so that an export can
-    run beside a live server (whose running trial the recovery would close)."""
+    run beside a live server (whose running trial the recovery would close). The key is
+    checked against the installation's (server/domain/installation.py)."""
     from server.core.config import Settings
     from server.db.engine import Database
-    from server.db.migrate import upgrade
     from server.domain.audit import audit_key
+    from server.domain.installation import open_installation
 
     settings = _settings(args)
     assert isinstance(settings, Settings)
-    key = audit_key(settings.secret())  # creates the data directory (0700) and the secret
+    settings.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
     db = Database.open(settings.sqlalchemy_url)
     try:
-        upgrade(db.engine)
+        installation = open_installation(db, settings, what="command")
     except BaseException:
         db.close()
         raise
-    return settings.data_dir, db, key
+    return settings.data_dir, db, audit_key(installation.secret)
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -602,8 +637,13 @@ def _import(args: argparse.Namespace) -> int:
 
 
 def _main(args: argparse.Namespace) -> int:
-    """Run a parsed server command; its refusals are one line on stderr."""
+    """Run a parsed server command; its refusals and start errors are one line on stderr (the
+    traceback of an unexpected error too, with ``LIMPACT_TRACEBACK=1``)."""
+    from sqlalchemy.exc import SQLAlchemyError
+
     from server.core.config import InsecureSecretError
+    from server.db.migrate import InstallationLockTimeoutError
+    from server.domain.installation import InstallationRefusedError
 
     try:
         if args.command == "serve":
@@ -615,15 +655,36 @@ def _main(args: argparse.Namespace) -> int:
         if args.command == "import":
             return _import(args)
         return _audit(args)
-    except InsecureSecretError as exc:
+    except InstallationRefusedError as exc:
+        sys.stderr.write(f"limpact: refused: {exc}\n")
+        return 2
+    except (InsecureSecretError, InstallationLockTimeoutError) as exc:
         sys.stderr.write(f"limpact: error: {exc}\n")
         return 2
     except ValueError as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        sys.stderr.write(f"limpact: error: {msg}\n")
+        sys.stderr.write(f"limpact: error: {_first_line(exc)}\n")
         return 2
     except KeyboardInterrupt:
         return 130
+    except SQLAlchemyError as exc:  # the database unreachable, refusing, or of another schema
+        if os.environ.get("LIMPACT_TRACEBACK") == "1":
+            raise
+        cause = getattr(exc, "orig", None) or exc
+        sys.stderr.write(f"limpact: error: the database: {_first_line(cause)}\n")
+        return 1
+    except Exception as exc:
+        if os.environ.get("LIMPACT_TRACEBACK") == "1":
+            raise
+        sys.stderr.write(
+            f"limpact: error: {type(exc).__name__}: {_first_line(exc)} (LIMPACT_TRACEBACK=1 "
+            "shows where)\n"
+        )
+        return 1
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 SERVE = Command("serve", "run the server and supervise the controller", _add_serve_arguments, _main)

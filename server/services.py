@@ -49,7 +49,6 @@ from server.crud import users as users_crud
 from server.crud.protocols import seed_builtins
 from server.crud.sessions import ControllerView
 from server.db.engine import Database
-from server.db.migrate import upgrade
 from server.db.models import (
     AuditHead,
     AuthSession,
@@ -63,6 +62,7 @@ from server.db.models import (
 from server.domain import audit
 from server.domain.anchor import Anchor, AnchorWriter, anchor_key
 from server.domain.audit import audit_key
+from server.domain.installation import open_installation
 from server.station.monitor import (
     EstopLatchedError,
     EstopResult,
@@ -642,16 +642,34 @@ def build_services(
     migrate: bool = True,
     monitor: bool = True,
     controller_command: Sequence[str] | None = None,
+    create_key: bool = False,
 ) -> AppServices:
-    """Open (and migrate) the database and make the services; threads are not started yet."""
+    """Open (and migrate) the database and make the services; threads are not started yet.
+
+    With ``migrate``, the migrations, the check of the installation's key and the seeding run
+    under the installation's start-up lock (server/domain/installation.py; ``create_key``: this
+    is ``limpact serve``, which may make the key of an empty installation). Raises
+    :class:`~server.domain.installation.InstallationRefusedError` for a key that is not the
+    installation's."""
     settings.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
     db = Database.open(settings.sqlalchemy_url, read_cache_rows=settings.read_cache_rows)
     if migrate:
-        upgrade(db.engine)
+        try:
+            open_installation(
+                db,
+                settings,
+                create_key=create_key,
+                what="server" if monitor else "command",
+                seed=lambda session, key: seed_builtins(session=session, key=key),
+            )
+        except BaseException:
+            db.close()
+            raise
     services = AppServices.build(settings, db)
-    with db.writer() as session:
-        if seed_builtins(session=session, key=services.audit_key):
-            session.commit()
+    if not migrate:  # a database made ready by the caller (tests): seed here, unlocked
+        with db.writer() as session:
+            if seed_builtins(session=session, key=services.audit_key):
+                session.commit()
     with db.reader() as session:  # a restart forgives no failed login (server/core/ratelimit.py)
         services.limiter.restore(
             auth_crud.recent_login_events(session=session, within_s=settings.login_forget_after_s)

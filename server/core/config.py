@@ -5,9 +5,11 @@ directory (``LIMPACT_DATA_DIR``, default ``./var``), the database (``LIMPACT_DAT
 default a SQLite file in the data directory), the listening address and TLS, session timeouts
 and the login throttle. Command-line options override the environment.
 
-There is no built-in secret. The secret that keys session tokens and the audit chain lives in
-``<data dir>/secret_key``; :func:`load_or_create_secret` generates it on first start (32 random
-bytes, mode 0600) and refuses to start with a file that is too short, a known placeholder, or
+There is no built-in secret. The secret that keys session tokens and the audit chain is the
+installation's key (docs/installation.md): ``LIMPACT_SECRET_KEY``, else
+``<data dir>/secret_key``; :func:`load_or_create_secret` generates that file (32 random
+bytes, mode 0600) where a key may be made (the first start of an installation,
+server/domain/installation.py) and refuses a file that is too short, a known placeholder, or
 readable by group or others (as full-stack-fastapi-template refuses ``changethis``).
 
 The audit chain's anchor (server/domain/anchor.py) is a file of signed head hashes kept apart
@@ -168,10 +170,46 @@ class Settings(BaseSettings):
                 return "postgresql+psycopg://" + url[len(prefix) :]
         return url
 
-    def secret(self) -> str:
-        """The secret: ``LIMPACT_SECRET_KEY`` if set, else the data directory's file."""
+    @property
+    def own_database(self) -> bool:
+        """True when the database is the data directory's own SQLite file (the default): a
+        key made here cannot disagree with another station's. False for any other URL (a
+        PostgreSQL database several stations share)."""
+        own = f"sqlite:///{(self.data_dir / 'limpact.db').resolve()}"
+        return self.database_url is None or self.sqlalchemy_url == own
+
+    @property
+    def secret_file(self) -> Path:
+        """Where the key is looked for without ``LIMPACT_SECRET_KEY``: ``<data_dir>/secret_key``."""
+        return self.data_dir / SECRET_FILE_NAME
+
+    def secret_source(self) -> str:
+        """Where :meth:`secret` takes the key from, for messages (never the key itself)."""
+        if self.secret_key is not None:
+            return "LIMPACT_SECRET_KEY"
+        return str(self.secret_file)
+
+    def secret_exists(self) -> bool:
+        """Whether there is a key (``LIMPACT_SECRET_KEY`` or the file) to read, unmade."""
+        return self.secret_key is not None or self.secret_file.exists()
+
+    def secret(self, *, create: bool = True) -> str:
+        """The secret: ``LIMPACT_SECRET_KEY`` if set, else the data directory's file, which is
+        generated when missing only with ``create`` (docs/installation.md says who may).
+
+        Raises
+        ------
+        InsecureSecretError
+            The key is insecure, or missing and ``create`` is False.
+        """
         if self.secret_key is not None:
             return self.secret_key.get_secret_value()
+        if not create and not self.secret_file.exists():
+            raise InsecureSecretError(
+                f"no installation key: LIMPACT_SECRET_KEY is not set and {self.secret_file} "
+                "does not exist; give this station the installation's key (see "
+                "docs/installation.md)"
+            )
         return load_or_create_secret(self.data_dir)
 
     @property

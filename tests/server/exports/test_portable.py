@@ -608,6 +608,8 @@ def test_cli_export_and_import_exit_codes_progress_and_user_mapping(
     # The target: a new installation where `user add admin` ran (it stores the built-in
     # protocols, as `serve` does, and has its own admin).
     monkeypatch.setenv("LIMPACT_DATABASE_URL", target_url)
+    # A command on a shared database never makes a key (docs/installation.md): give it one.
+    monkeypatch.setenv("LIMPACT_SECRET_KEY", "target-installation-secret-" + "x" * 20)
     target_dir = tmp_path / "target-data"
     monkeypatch.setattr(sys, "stdin", io.StringIO("target-admin-pass\n"))
     assert main(["user", "add", "admin", "--role", "admin", "--data-dir", str(target_dir)]) == 0
