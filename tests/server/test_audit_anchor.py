@@ -324,6 +324,7 @@ def test_the_anchor_and_its_key_can_live_apart_from_the_data(
         "audit_anchor_key_file": key_file,
     }
     settings = make_settings(tmp_path / "data", db_url, **apart)
+    settings.secret()  # the installation's key, as its first server made it (a shared database)
     env = {"LIMPACT_AUDIT_ANCHOR": str(elsewhere / "anchor.jsonl")}
     r = limpact_here(
         settings, "audit", "verify", LIMPACT_AUDIT_ANCHOR_KEY_FILE=str(key_file), **env
