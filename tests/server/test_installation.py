@@ -14,12 +14,16 @@ import time
 from pathlib import Path
 
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import func, select, text
 
 from server.cli import main
 from server.core.config import InsecureSecretError
 from server.db.engine import Database
-from server.db.migrate import installation_lock
+from server.db.migrate import (
+    INSTALLATION_LOCK_KEY,
+    InstallationLockTimeoutError,
+    installation_lock,
+)
 from server.db.models import AuditEntry, Installation
 from server.domain import audit
 from server.domain.installation import (
@@ -242,3 +246,27 @@ def test_an_unreachable_database_is_one_line(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("limpact: error: the database: ")
     assert "Traceback" not in err
+
+
+def test_a_start_that_waits_too_long_for_the_lock_gives_up_naming_the_holder(
+    db_url: str,
+) -> None:
+    if not db_url.startswith("postgresql"):
+        pytest.skip("SQLite takes no start-up lock")
+    db = Database.open(db_url)
+    try:
+        with db.engine.connect() as holder:
+            holder.execute(
+                text("SELECT pg_advisory_lock(:k)"), {"k": INSTALLATION_LOCK_KEY}
+            ).scalar_one()
+            pid = holder.execute(text("SELECT pg_backend_pid()")).scalar_one()
+            t0 = time.monotonic()
+            with (
+                pytest.raises(InstallationLockTimeoutError, match=f"pid {pid}\\)"),
+                installation_lock(db.engine, wait_s=0.5),
+            ):
+                pytest.fail("the lock was taken while another connection held it")
+            assert 0.4 < time.monotonic() - t0 < 5.0
+            holder.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": INSTALLATION_LOCK_KEY})
+    finally:
+        db.close()
