@@ -31,7 +31,7 @@ ROUNDS = 4
 SERVERS = 3
 
 
-def _empty_database(server: str) -> str:
+def empty_database(server: str) -> str:
     """A new database on ``server`` with nothing in it (not migrated)."""
     name = f"limpact_test_{secrets.token_hex(4)}_concurrent"
     admin = create_engine(server, isolation_level="AUTOCOMMIT")
@@ -43,7 +43,7 @@ def _empty_database(server: str) -> str:
     return make_url(server).set(database=name).render_as_string(hide_password=False)
 
 
-def _drop(server: str, url: str) -> None:
+def drop_database(server: str, url: str) -> None:
     admin = create_engine(server, isolation_level="AUTOCOMMIT")
     try:
         with admin.connect() as c:
@@ -52,13 +52,19 @@ def _drop(server: str, url: str) -> None:
         admin.dispose()
 
 
-class _Started:
-    def __init__(self, work: Path, url: str, key: str) -> None:
+class Started:
+    """``limpact serve`` without a controller on ``url`` (``key``: LIMPACT_SECRET_KEY, None:
+    none), started at once, its stdout and stderr in ``work``."""
+
+    def __init__(self, work: Path, url: str, key: str | None) -> None:
         self.work = work
         work.mkdir(parents=True)
+        self.data = work / "data"
         self.port = free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("LIMPACT_")}
-        env |= {"LIMPACT_DATABASE_URL": url, "LIMPACT_SECRET_KEY": key}
+        env["LIMPACT_DATABASE_URL"] = url
+        if key is not None:
+            env["LIMPACT_SECRET_KEY"] = key
         self.out = open(work / "stdout.log", "wb")  # noqa: SIM115 - closed in stop
         self.err = open(work / "stderr.log", "wb")  # noqa: SIM115 - closed in stop
         cmd = [
@@ -95,9 +101,9 @@ class _Started:
 
 def _one_round(tmp: Path, server_url: str) -> list[str]:
     """Start :data:`SERVERS` servers at once on a fresh database; return what went wrong."""
-    url = _empty_database(server_url)
+    url = empty_database(server_url)
     key = secrets.token_urlsafe(32)
-    started = [_Started(tmp / f"s{i}", url, key) for i in range(SERVERS)]
+    started = [Started(tmp / f"s{i}", url, key) for i in range(SERVERS)]
     wrong: list[str] = []
     try:
         end = time.monotonic() + 180.0
@@ -138,7 +144,7 @@ def _one_round(tmp: Path, server_url: str) -> list[str]:
                 wrong.append(f"the audit chain does not verify: {report.problems[:3]}")
     finally:
         db.close()
-        _drop(server_url, url)
+        drop_database(server_url, url)
     return wrong
 
 

@@ -22,7 +22,7 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
-from tests.server.live import ROOT, LiveServer, ServerExitedError
+from tests.server.live import ROOT, LiveServer, ServerExitedError, wait_for
 
 #: The label of the fingerprint, as docs/installation.md gives it (an operator can work the
 #: fingerprint of a key out by hand with it).
@@ -188,3 +188,34 @@ def test_commands_given_only_the_database_url_refuse_and_write_nothing(
     assert f"audit trail ok: {rows} rows" in done.stdout
     done = _limpact(right, "user", "list", "--data-dir", str(elsewhere))
     assert done.returncode == 0 and "intruder" not in done.stdout, done.stdout + done.stderr
+
+
+def test_the_first_server_of_an_empty_installation_makes_the_key_and_says_where(
+    tmp_path: Path, postgres_server: str
+) -> None:
+    from tests.server.multi.test_concurrent_start import Started, drop_database, empty_database
+
+    url = empty_database(postgres_server)
+    first = Started(tmp_path / "first", url, key=None)
+    try:
+        wait_for(lambda: first.proc.poll() is not None or first.healthy(), 120.0, "the server")
+        assert first.proc.poll() is None, first.logs()
+    finally:
+        first.stop()
+    try:
+        out, err = first.logs()
+        key_file = first.data / "secret_key"
+        key = key_file.read_text().strip()
+        made = [line for line in out.splitlines() if "made its key" in line]
+        assert len(made) == 1 and str(key_file) in made[0] and fingerprint(key) in made[0], out
+        assert "Traceback" not in out + err
+        # Another station without the key refuses; with it, it is let in.
+        pw = tmp_path / "pw"
+        pw.write_text("a-long-enough-password-1\n")
+        add = ("user", "add", "ben", "--role", "viewer", "--password-file", str(pw))
+        done = _limpact(_bare_env(url), *add, "--data-dir", str(tmp_path / "second"))
+        assert done.returncode != 0 and fingerprint(key) in _one_line(done.stderr)
+        done = _limpact(_bare_env(url, key), *add, "--data-dir", str(tmp_path / "second"))
+        assert done.returncode == 0, done.stderr
+    finally:
+        drop_database(postgres_server, url)
