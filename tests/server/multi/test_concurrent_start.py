@@ -29,6 +29,9 @@ from tests.server.live import ROOT, free_port
 
 ROUNDS = 4
 SERVERS = 3
+#: How long a start may take: what is tested is that none crashes, not its speed (on a shared
+#: 2-core machine the imports alone took up to 3 minutes with three at once).
+START_S = 600.0
 
 
 def empty_database(server: str) -> str:
@@ -106,7 +109,7 @@ def _one_round(tmp: Path, server_url: str) -> list[str]:
     started = [Started(tmp / f"s{i}", url, key) for i in range(SERVERS)]
     wrong: list[str] = []
     try:
-        end = time.monotonic() + 180.0
+        end = time.monotonic() + START_S
         pending = set(range(SERVERS))
         while pending and time.monotonic() < end:
             for i in sorted(pending):
@@ -116,7 +119,7 @@ def _one_round(tmp: Path, server_url: str) -> list[str]:
                 elif started[i].healthy():
                     pending.discard(i)
             time.sleep(0.2)
-        wrong += [f"server {i} did not answer within 180 s" for i in sorted(pending)]
+        wrong += [f"server {i} did not answer within {START_S:g} s" for i in sorted(pending)]
     finally:
         for s in started:
             s.stop()

@@ -9,13 +9,14 @@ given only the database URL never invent a key: they refuse, and write nothing.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import os
 import secrets
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
@@ -27,6 +28,31 @@ from tests.server.live import ROOT, LiveServer, ServerExitedError, wait_for
 #: The label of the fingerprint, as docs/installation.md gives it (an operator can work the
 #: fingerprint of a key out by hand with it).
 LABEL = b"limpact installation key fingerprint"
+
+
+#: How long a start may take (a shared 2-core machine under load; what is tested is not speed).
+START_S = 300.0
+
+
+@pytest.fixture
+def station(
+    tmp_path: Path, pg_database: str, installation_key: str
+) -> Iterator[Callable[[str], LiveServer]]:
+    """Start a station (no controller) with the installation's key; all stopped at the end."""
+    started: list[LiveServer] = []
+
+    def start(name: str) -> LiveServer:
+        s = LiveServer(
+            tmp_path / name, database_url=pg_database, secret_key=installation_key,
+            controller=False,
+        )  # fmt: skip
+        started.append(s)
+        return s.start(timeout_s=START_S)
+
+    yield start
+    for s in reversed(started):
+        with contextlib.suppress(Exception):
+            s.stop()
 
 
 def fingerprint(key: str) -> str:
@@ -78,12 +104,12 @@ def _refusal_line(log: str) -> str:
 
 
 def test_a_server_with_another_key_refuses_to_start_naming_both_fingerprints(
-    stations: Callable[..., list[LiveServer]],
+    station: Callable[[str], LiveServer],
     tmp_path: Path,
     pg_database: str,
     installation_key: str,
 ) -> None:
-    (a,) = stations(1, controllers=0)
+    a = station("a")
     # B's account is made with the installation's key; then B is started with another one.
     b = LiveServer(
         tmp_path / "b", database_url=pg_database, secret_key=installation_key, controller=False
@@ -92,7 +118,7 @@ def test_a_server_with_another_key_refuses_to_start_naming_both_fingerprints(
     b.env["LIMPACT_SECRET_KEY"] = other
     try:
         with pytest.raises(ServerExitedError) as exited:
-            b.start(timeout_s=90)
+            b.start(timeout_s=START_S)
     finally:
         b.stop()
     assert exited.value.code != 0
@@ -108,7 +134,7 @@ def test_a_server_with_another_key_refuses_to_start_naming_both_fingerprints(
     del c.env["LIMPACT_SECRET_KEY"]
     try:
         with pytest.raises(ServerExitedError) as exited:
-            c.start(timeout_s=90)
+            c.start(timeout_s=START_S)
     finally:
         c.stop()
     line = _refusal_line(exited.value.log)
@@ -119,9 +145,9 @@ def test_a_server_with_another_key_refuses_to_start_naming_both_fingerprints(
 
 
 def test_with_the_same_key_a_token_and_the_audit_rows_cross_stations(
-    stations: Callable[..., list[LiveServer]], pg_database: str, installation_key: str
+    station: Callable[[str], LiveServer],
 ) -> None:
-    a, b = stations(2, controllers=0)
+    a, b = station("a"), station("b")
     a.post("/patients", json={**_patient(), "code": "KEY-A1"})
     token = a.api().headers["Authorization"]
     r = httpx.get(f"{b.base}/patients", headers={"Authorization": token}, timeout=30)
@@ -139,12 +165,12 @@ def _patient() -> dict[str, object]:
 
 
 def test_commands_given_only_the_database_url_refuse_and_write_nothing(
-    stations: Callable[..., list[LiveServer]],
+    station: Callable[[str], LiveServer],
     tmp_path: Path,
     pg_database: str,
     installation_key: str,
 ) -> None:
-    (a,) = stations(1, controllers=0)
+    a = station("a")
     a.post("/patients", json={**_patient(), "code": "KEY-B1"})
     rows = _audit_rows(pg_database)
     elsewhere = tmp_path / "elsewhere"  # another host's data directory: no key file
@@ -198,7 +224,7 @@ def test_the_first_server_of_an_empty_installation_makes_the_key_and_says_where(
     url = empty_database(postgres_server)
     first = Started(tmp_path / "first", url, key=None)
     try:
-        wait_for(lambda: first.proc.poll() is not None or first.healthy(), 120.0, "the server")
+        wait_for(lambda: first.proc.poll() is not None or first.healthy(), START_S, "the server")
         assert first.proc.poll() is None, first.logs()
     finally:
         first.stop()
