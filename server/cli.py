@@ -38,7 +38,7 @@ import getpass
 import logging
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -137,6 +137,20 @@ def _add_audit_arguments(audit: argparse.ArgumentParser) -> None:
         action="store_true",
         help="exit 1 when there is no anchor file to check against",
     )
+    p.add_argument(
+        "--since-anchor",
+        action="store_true",
+        help="start at the newest anchor whose signature holds (rows before it were verified "
+        "when it was written); default: the whole chain",
+    )
+    p.add_argument(
+        "--progress-every",
+        type=float,
+        default=2.0,
+        metavar="SECONDS",
+        help="print the progress on stderr at most this often (default 2; 0: every batch)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
 def _add_export_arguments(p: argparse.ArgumentParser) -> None:
@@ -469,6 +483,8 @@ def _audit(args: argparse.Namespace) -> int:
                 anchor_path=args.anchor or services.anchor.path,
                 anchor_key=akey or services.anchor.key,
                 extra=extra,
+                since_anchor=args.since_anchor,
+                progress=None if args.quiet else _verify_progress(args.progress_every),
             )
     finally:
         services.db.close()
@@ -479,6 +495,8 @@ def _audit(args: argparse.Namespace) -> int:
             f"audit trail ok: {report.rows} rows, head seq {report.head_seq}, "
             f"hash {report.head_hash}"
         )
+        if report.rows_skipped:
+            line += f" (from the anchor at seq {report.rows_skipped})"
         if report.newest_anchor is not None:
             newest = report.newest_anchor.describe()
             line += f"; {report.anchors} anchor(s) agree, the newest {newest}"
@@ -491,6 +509,24 @@ def _audit(args: argparse.Namespace) -> int:
         print(f"audit {p.kind}: {p.message}")
     print(f"audit trail BROKEN: {len(report.problems)} problem(s) in {report.rows} rows")
     return 1
+
+
+def _verify_progress(interval_s: float = 2.0) -> Callable[[int, int], None]:
+    """A verify progress callback printing ``verified N of M rows (P %)`` on stderr every
+    ``interval_s`` (and once at the end of a run that printed)."""
+    last = [time.monotonic(), 0.0]
+
+    def report(done: int, total: int) -> None:
+        now = time.monotonic()
+        final = done >= total
+        if now - last[0] < interval_s and not (final and last[1]):
+            return
+        last[0], last[1] = now, 1.0
+        pct = 100.0 * done / total if total else 100.0
+        sys.stderr.write(f"limpact: verified {done} of {total} rows ({pct:.1f} %)\n")
+        sys.stderr.flush()
+
+    return report
 
 
 class _ProgressPrinter:

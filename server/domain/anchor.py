@@ -39,7 +39,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from server.domain.audit import AuditProblem, VerifyReport, canonical_json, verify
+from server.domain.audit import AuditProblem, ProgressFn, VerifyReport, canonical_json, verify
 
 __all__ = [
     "ANCHOR_VERSION",
@@ -197,12 +197,18 @@ def verify_anchored(
     anchor_path: Path,
     anchor_key: bytes,
     extra: list[Anchor] | None = None,
+    since_anchor: bool = False,
+    progress: ProgressFn | None = None,
 ) -> VerifyReport:
     """:func:`server.domain.audit.verify` against the anchors of ``anchor_path`` and ``extra``
     (heads named by export manifests), with the anchor file's own problems.
 
     A line that does not verify is a problem (kind ``anchor``); a missing or empty file is a
-    warning, as is a file that cannot be read.
+    warning, as is a file that cannot be read. ``since_anchor`` starts the walk at the newest
+    anchor of the file whose signature holds (the rows before it were verified when it was
+    written and are not read again: a verify of the newest day reads the newest day); without
+    one the whole chain is walked, with a warning. ``progress``: see
+    :func:`server.domain.audit.verify`.
     """
     try:
         found = read_anchors(anchor_path, anchor_key)
@@ -211,7 +217,16 @@ def verify_anchored(
         unreadable: str | None = f"{anchor_path} cannot be read: {exc.strerror or exc}"
     else:
         unreadable = None
-    report = verify(session=session, key=key, anchors=[*found.anchors, *(extra or [])])
+    start = max(found.anchors, key=lambda a: (a.seq, a.at)) if found.anchors else None
+    report = verify(
+        session=session,
+        key=key,
+        anchors=[*found.anchors, *(extra or [])],
+        start=start if since_anchor else None,
+        progress=progress,
+    )
+    if since_anchor and start is None:
+        report.warnings.append("no valid anchor to start from: the whole chain was verified")
     for number, why in found.bad_lines:
         report.problems.append(
             AuditProblem(0, "anchor", f"line {number} of the anchor {anchor_path}: {why}")

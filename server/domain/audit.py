@@ -12,8 +12,17 @@ key is derived from the server secret. Without the key nobody can make a row tha
 
 :func:`verify` walks the chain in ``seq`` order and names each such row. The database also
 refuses UPDATE and DELETE of ``audit_log`` (triggers from the migration), and the head row is
-locked while appending (``SELECT ... FOR UPDATE`` on PostgreSQL; SQLite writers hold the write
-lock from ``BEGIN IMMEDIATE``), so appends from concurrent requests form one chain.
+locked while appending (its row lock on PostgreSQL; SQLite writers hold the write lock from
+``BEGIN IMMEDIATE``), so appends from concurrent requests and servers form one chain.
+
+One chain for every station means every audited write of the installation takes that one lock,
+so it is taken as late and held as briefly as possible: :func:`append` only queues the row on
+the session, and the session's ``before_commit`` event (:func:`write_pending`) flushes the
+transaction's own changes, then locks and advances the head in one statement
+(``UPDATE audit_head SET last_seq = last_seq + n ... RETURNING``), computes the HMACs, inserts
+the rows and stores the head hash; the commit follows. The lock is held for three short
+statements and the commit (docs/scale.md has the measured hold times;
+:func:`lock_hold_stats` reports this process's).
 ``seq`` is not part of the hashed content: it is the position, which the chain itself checks.
 
 The head row sits in the same database as the rows, so someone who deletes the newest rows can
@@ -29,11 +38,14 @@ import datetime as dt
 import hashlib
 import hmac
 import json
-from collections.abc import Sequence
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import func, select
+from sqlalchemy import event, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from server.db.models import AuditEntry, AuditHead, User, utcnow
@@ -43,17 +55,36 @@ if TYPE_CHECKING:
 
 __all__ = [
     "GENESIS_HASH",
+    "ProgressFn",
     "AuditProblem",
     "VerifyReport",
     "append",
     "audit_key",
     "canonical_json",
     "list_entries",
+    "lock_hold_stats",
     "row_hash",
     "verify",
+    "write_pending",
 ]
 
 GENESIS_HASH = "0" * 64
+_PENDING = "limpact.audit_pending"  # Session.info: rows append() queued, with their keys
+_LOCKED_AT = "limpact.audit_locked_at"  # Session.info: perf_counter() when the head was locked
+_COLUMNS = (
+    "seq",
+    "ts",
+    "user_id",
+    "username",
+    "action",
+    "target_type",
+    "target_id",
+    "before_json",
+    "after_json",
+    "reason",
+    "prev_hash",
+    "row_hash",
+)
 
 
 def audit_key(secret: str) -> bytes:
@@ -74,8 +105,9 @@ def canonical_json(value: Any) -> str:
     )
 
 
-def row_hash(key: bytes, entry: AuditEntry) -> str:
-    """The HMAC of a row's content and its ``prev_hash`` (hex)."""
+def row_hash(key: bytes, entry: Any) -> str:
+    """The HMAC of a row's content and its ``prev_hash`` (hex); ``entry`` is an
+    :class:`AuditEntry` or a row of the ``audit_log`` table."""
     content = canonical_json(
         {
             "ts": entry.ts,
@@ -104,18 +136,21 @@ def append(
     before: Any = None,
     after: Any = None,
     reason: str | None = None,
+    defer: bool = True,
 ) -> AuditEntry:
     """Append one row to the chain inside the caller's transaction (committed with it).
 
     ``user`` None means the system (the supervisor, the CLI). ``before``/``after`` are JSON
     values (the object's public state before and after the change).
+
+    With ``defer`` (the default) the row is only queued on the session: it is chained and
+    written by :func:`write_pending` when the session commits (its ``before_commit`` event), as
+    the transaction's last statements, so the chain's head stays locked only for that and the
+    commit. ``seq``, ``ts``, ``prev_hash`` and ``row_hash`` of the returned row are set then.
+    ``defer=False`` chains it now (a caller that needs ``seq`` before it commits); the head is
+    then locked from here to the commit.
     """
-    head = session.execute(
-        select(AuditHead).where(AuditHead.id == 1).with_for_update()
-    ).scalar_one()
     entry = AuditEntry(
-        seq=head.last_seq + 1,
-        ts=utcnow().isoformat(timespec="microseconds"),
         user_id=user.id if user is not None else None,
         username=user.username if user is not None else None,
         action=action,
@@ -124,14 +159,108 @@ def append(
         before_json=None if before is None else canonical_json(before),
         after_json=None if after is None else canonical_json(after),
         reason=reason,
-        prev_hash=head.last_hash,
     )
-    entry.row_hash = row_hash(key, entry)
-    session.add(entry)
-    head.last_seq = entry.seq
-    head.last_hash = entry.row_hash
-    session.flush()
+    pending: list[tuple[bytes, AuditEntry]] = session.info.setdefault(_PENDING, [])
+    pending.append((key, entry))
+    if not defer:
+        write_pending(session)
     return entry
+
+
+def write_pending(session: Session) -> int:
+    """Chain and write the rows :func:`append` queued on ``session``; how many.
+
+    Flushes the session's other changes first, then takes the head's row lock with the one
+    statement that also advances it (``UPDATE audit_head ... RETURNING``; SQLite already holds
+    its write lock from ``BEGIN IMMEDIATE``), computes the HMACs, inserts the rows and stores
+    the new head hash. The lock is released by the commit or rollback that follows; the time
+    from the lock to then is recorded (:func:`lock_hold_stats`).
+    """
+    pending: list[tuple[bytes, AuditEntry]] = session.info.pop(_PENDING, [])
+    if not pending:
+        return 0
+    session.flush()  # the caller's own rows go first, before the head is locked
+    n = len(pending)
+    t0 = time.perf_counter()
+    last_seq, prev = session.execute(
+        update(AuditHead)
+        .where(AuditHead.id == 1)
+        .values(last_seq=AuditHead.last_seq + n)
+        .returning(AuditHead.last_seq, AuditHead.last_hash)
+        .execution_options(synchronize_session=False)
+    ).one()
+    if session.info.get(_LOCKED_AT) is None:
+        session.info[_LOCKED_AT] = t0
+    seq = int(last_seq) - n
+    rows = []
+    for key, entry in pending:
+        seq += 1
+        entry.seq = seq
+        entry.ts = utcnow().isoformat(timespec="microseconds")
+        entry.prev_hash = prev
+        entry.row_hash = prev = row_hash(key, entry)
+        rows.append({c: getattr(entry, c) for c in _COLUMNS})
+    session.execute(insert(AuditEntry), rows)
+    session.execute(
+        update(AuditHead)
+        .where(AuditHead.id == 1)
+        .values(last_hash=prev)
+        .execution_options(synchronize_session=False)
+    )
+    return n
+
+
+class _LockStats:
+    """The last hold times of the chain's head lock in this process (seconds)."""
+
+    def __init__(self, keep: int = 100_000) -> None:
+        self._lock = threading.Lock()
+        self._held: deque[float] = deque(maxlen=keep)
+
+    def add(self, held_s: float) -> None:
+        with self._lock:
+            self._held.append(held_s)
+
+    def snapshot(self) -> list[float]:
+        with self._lock:
+            return list(self._held)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._held.clear()
+
+
+LOCK_STATS = _LockStats()
+
+
+def lock_hold_stats() -> dict[str, float]:
+    """How long this process held the head lock per commit: n, p50_ms, p99_ms, max_ms."""
+    held = sorted(LOCK_STATS.snapshot())
+    if not held:
+        return {"n": 0, "p50_ms": 0.0, "p99_ms": 0.0, "max_ms": 0.0}
+
+    def q(f: float) -> float:
+        return held[min(len(held) - 1, int(f * len(held)))] * 1e3
+
+    return {"n": len(held), "p50_ms": q(0.5), "p99_ms": q(0.99), "max_ms": held[-1] * 1e3}
+
+
+@event.listens_for(Session, "before_commit")
+def _before_commit(session: Session) -> None:
+    write_pending(session)
+
+
+@event.listens_for(Session, "after_commit")
+def _after_commit(session: Session) -> None:
+    t0 = session.info.pop(_LOCKED_AT, None)
+    if t0 is not None:
+        LOCK_STATS.add(time.perf_counter() - t0)
+
+
+@event.listens_for(Session, "after_soft_rollback")
+def _after_rollback(session: Session, _previous: Any) -> None:
+    session.info.pop(_LOCKED_AT, None)
+    session.info.pop(_PENDING, None)
 
 
 def list_entries(
@@ -145,11 +274,15 @@ def list_entries(
     until: dt.datetime | None = None,
     skip: int = 0,
     limit: int = 100,
+    before_seq: int | None = None,
 ) -> tuple[list[AuditEntry], int]:
     """Rows matching every given filter, newest first, and how many match in all.
 
     ``action`` matches exactly or as a prefix ending in ``.`` (``"patient."``); ``since`` and
-    ``until`` bound the UTC time (inclusive).
+    ``until`` bound the UTC time (inclusive). ``before_seq`` (keyset pagination) keeps the rows
+    older than that seq; the count is of every row matching the filters. Without any filter it
+    is the head's seq (every seq from 1 to it is a row of an intact chain), not a count of ten
+    million rows.
     """
     conds = []
     if action:
@@ -168,11 +301,18 @@ def list_entries(
         conds.append(AuditEntry.ts >= since.astimezone(dt.UTC).isoformat(timespec="microseconds"))
     if until is not None:
         conds.append(AuditEntry.ts <= until.astimezone(dt.UTC).isoformat(timespec="microseconds"))
-    count = session.execute(select(func.count()).select_from(AuditEntry).where(*conds)).scalar_one()
+    if conds:
+        count = session.execute(
+            select(func.count()).select_from(AuditEntry).where(*conds)
+        ).scalar_one()
+    else:
+        count = session.execute(select(AuditHead.last_seq).where(AuditHead.id == 1)).scalar()
+    if before_seq is not None:
+        conds.append(AuditEntry.seq < before_seq)
     rows = session.execute(
         select(AuditEntry).where(*conds).order_by(AuditEntry.seq.desc()).offset(skip).limit(limit)
     ).scalars()
-    return list(rows), int(count)
+    return list(rows), int(count or 0)
 
 
 @dataclass(frozen=True)
@@ -193,6 +333,7 @@ class VerifyReport:
     head_seq: int = 0
     head_hash: str = GENESIS_HASH
     problems: list[AuditProblem] = field(default_factory=list)
+    rows_skipped: int = 0  # rows up to the starting anchor, verified before
     anchors: int = 0  # how many anchors were checked
     newest_anchor: Anchor | None = None  # the one with the highest seq
     warnings: list[str] = field(default_factory=list)  # e.g. no anchor to check against
@@ -204,29 +345,73 @@ class VerifyReport:
         return not self.problems
 
 
-def _describe(e: AuditEntry) -> str:
+def _describe(e: Any) -> str:
     return f"seq {e.seq} ({e.ts}, {e.action} {e.target_type} {e.target_id or '-'})"
 
 
+ProgressFn = Callable[[int, int], None]  # (rows checked, rows to check)
+
+
 def verify(
-    *, session: Session, key: bytes, batch: int = 1000, anchors: Sequence[Anchor] = ()
+    *,
+    session: Session,
+    key: bytes,
+    batch: int = 5000,
+    anchors: Sequence[Anchor] = (),
+    start: Anchor | None = None,
+    progress: ProgressFn | None = None,
 ) -> VerifyReport:
-    """Walk the whole chain and report every changed, removed or inserted row; with
-    ``anchors``, also a cut tail and rewritten rows (:func:`_check_anchors`)."""
+    """Walk the chain and report every changed, removed or inserted row; with ``anchors``,
+    also a cut tail and rewritten rows (:func:`_check_anchors`).
+
+    The rows are streamed in batches of ``batch`` (a server-side cursor on PostgreSQL), so the
+    memory does not grow with the chain. ``start``, an anchor that verified before (its line's
+    signature holds), begins the walk after its row: that row must still have the anchored
+    hash, and anchors older than it are not checked again. ``progress`` is called after every
+    batch with the rows checked so far and the rows to check (from the head's seq).
+    """
     report = VerifyReport()
     anchored: dict[int, list[Anchor]] = {}
+    first_seq = 0 if start is None else start.seq
     for a in anchors:
-        if a.seq > 0:  # an anchor of the empty chain says nothing
+        if a.seq > first_seq:  # an anchor of the empty chain says nothing
             anchored.setdefault(a.seq, []).append(a)
-    stored: dict[int, AuditEntry] = {}  # the anchored rows as they are
-    last_row: AuditEntry | None = None
+    stored: dict[int, Any] = {}  # the anchored rows as they are
+    last_row: Any = None
     head = session.execute(select(AuditHead).where(AuditHead.id == 1)).scalar_one_or_none()
-    rows = session.execute(select(AuditEntry).order_by(AuditEntry.seq)).scalars().yield_per(batch)
     prev_hash = GENESIS_HASH  # row_hash of the last row that belongs to the chain
     prev_seq = 0
-    pending: AuditEntry | None = None  # a row that did not match its own hash
+    if start is not None and start.seq > 0:
+        at = session.execute(
+            select(AuditEntry.__table__).where(AuditEntry.seq == start.seq)
+        ).one_or_none()
+        if at is None:
+            report.problems.append(
+                AuditProblem(
+                    start.seq,
+                    "removed",
+                    f"the row of the starting anchor {start.describe()} was removed",
+                )
+            )
+        elif at.row_hash != start.head_hash or row_hash(key, at) != at.row_hash:
+            report.problems.append(
+                AuditProblem(
+                    start.seq,
+                    "rewritten",
+                    f"row {_describe(at)} is not the row of the starting anchor "
+                    f"{start.describe()}: it was changed or rewritten; verify the full chain",
+                )
+            )
+        prev_hash, prev_seq = start.head_hash, start.seq
+        report.rows_skipped = start.seq
+    total = max(0, (head.last_seq if head is not None else 0) - first_seq)
+    rows = session.execute(
+        select(AuditEntry.__table__).where(AuditEntry.seq > first_seq).order_by(AuditEntry.seq),
+        execution_options={"yield_per": batch},
+    )
+    pending: Any = None  # a row that did not match its own hash
 
-    def settle(bad: AuditEntry, next_prev_hash: str | None) -> None:
+    def settle(bad: Any, next_prev_hash: str | None) -> None:
         nonlocal prev_hash, prev_seq
         if next_prev_hash is not None and next_prev_hash == prev_hash:
             # The chain goes around this row: it was put in afterwards.
@@ -242,6 +427,8 @@ def verify(
 
     for row in rows:
         report.rows += 1
+        if progress is not None and report.rows % batch == 0:
+            progress(report.rows, total)
         last_row = row
         if row.seq in anchored:
             stored[row.seq] = row
@@ -272,8 +459,10 @@ def verify(
         prev_hash, prev_seq = row.row_hash, row.seq
     if pending is not None:
         settle(pending, head.last_hash if head is not None else None)
+    if progress is not None:
+        progress(report.rows, total)
     if anchored:
-        _check_anchors(report, anchored, stored, last_row)
+        _check_anchors(report, anchored, stored, last_row, first_seq)
     if head is None:
         report.problems.append(AuditProblem(0, "head", "the audit head row is missing"))
         return report
@@ -297,8 +486,9 @@ def verify(
 def _check_anchors(
     report: VerifyReport,
     anchored: dict[int, list[Anchor]],
-    stored: dict[int, AuditEntry],
-    last_row: AuditEntry | None,
+    stored: dict[int, Any],
+    last_row: Any,
+    first_seq: int = 0,
 ) -> None:
     """Compare each anchor with the row it names.
 
@@ -309,7 +499,7 @@ def _check_anchors(
     everyone = [a for group in anchored.values() for a in group]
     report.anchors = len(everyone)
     report.newest_anchor = max(everyone, key=lambda a: (a.seq, a.at))
-    end = last_row.seq if last_row is not None else 0
+    end = last_row.seq if last_row is not None else first_seq
     beyond = [a for a in everyone if a.seq > end]
     if beyond:
         newest = max(beyond, key=lambda a: (a.seq, a.at))

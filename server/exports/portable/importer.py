@@ -619,6 +619,7 @@ def _load_audit(
         if row["target_type"] == "user" and target_id in user_map:
             target_id = user_map[target_id]
         entry = audit.append(
+            defer=False,
             session=session,
             key=key,
             user=None,
