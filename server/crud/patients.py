@@ -152,9 +152,18 @@ def _like(text: str) -> str:
 
 
 def list_patients(
-    *, session: Session, q: str | None = None, skip: int = 0, limit: int = 50
+    *,
+    session: Session,
+    q: str | None = None,
+    skip: int = 0,
+    limit: int = 50,
+    after_code: str | None = None,
 ) -> tuple[list[Patient], int]:
-    """Patients whose code or diagnosis contains ``q`` (case-insensitive), by code."""
+    """Patients whose code or diagnosis contains ``q`` (case-insensitive), by code, and how
+    many match in all.
+
+    ``after_code`` (keyset pagination) keeps the codes after it: the page is one range scan of
+    the code's unique index however deep it is."""
     conds = []
     if q:
         pattern = _like(q)
@@ -165,6 +174,8 @@ def list_patients(
             )
         )
     count = session.execute(select(func.count()).select_from(Patient).where(*conds)).scalar_one()
+    if after_code is not None:
+        conds.append(Patient.code > after_code)
     rows = session.execute(
         select(Patient).where(*conds).order_by(Patient.code).offset(skip).limit(limit)
     ).scalars()

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, tuple_
 from sqlalchemy.orm import Session
 
 from server.core.errors import ConflictError, InvalidError, NotFoundError
@@ -473,8 +473,13 @@ def list_sessions(
     status: str | None = None,
     skip: int = 0,
     limit: int = 50,
+    after: tuple[dt.datetime, str] | None = None,
 ) -> tuple[list[ClinicalSession], int]:
-    """Sessions, newest first, optionally of one patient and/or status."""
+    """Sessions, newest first (then by id, descending), optionally of one patient and/or status,
+    and how many match in all.
+
+    ``after`` (keyset pagination): the ``(created_at, id)`` of the previous page's last row;
+    the page is the rows after it in this order (one range scan of the indexes of 0007)."""
     conds = []
     if patient_id is not None:
         conds.append(ClinicalSession.patient_id == patient_id)
@@ -483,10 +488,12 @@ def list_sessions(
     count = session.execute(
         select(func.count()).select_from(ClinicalSession).where(*conds)
     ).scalar_one()
+    if after is not None:
+        conds.append(tuple_(ClinicalSession.created_at, ClinicalSession.id) < after)
     rows = session.execute(
         select(ClinicalSession)
         .where(*conds)
-        .order_by(ClinicalSession.created_at.desc(), ClinicalSession.id)
+        .order_by(ClinicalSession.created_at.desc(), ClinicalSession.id.desc())
         .offset(skip)
         .limit(limit)
     ).scalars()

@@ -23,13 +23,20 @@ def get_trial(*, session: Session, trial_id: str) -> Trial:
 
 
 def list_trials(
-    *, session: Session, clinical: ClinicalSession, skip: int = 0, limit: int = 100
+    *,
+    session: Session,
+    clinical: ClinicalSession,
+    skip: int = 0,
+    limit: int = 100,
+    after_run: int | None = None,
 ) -> tuple[list[Trial], int]:
-    """A session's trials, oldest (lowest run) first, and how many it has."""
+    """A session's trials, oldest (lowest run) first, and how many it has; ``after_run``
+    (keyset pagination) keeps the runs after it."""
     cond = Trial.session_id == clinical.id
     count = session.execute(select(func.count()).select_from(Trial).where(cond)).scalar_one()
+    conds = [cond] if after_run is None else [cond, Trial.run > after_run]
     rows = session.execute(
-        select(Trial).where(cond).order_by(Trial.run).offset(skip).limit(limit)
+        select(Trial).where(*conds).order_by(Trial.run).offset(skip).limit(limit)
     ).scalars()
     return list(rows), int(count)
 

@@ -27,6 +27,7 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     String,
     Text,
@@ -183,6 +184,12 @@ class AuditEntry(Base):
     """
 
     __tablename__ = "audit_log"
+    # keyset pages of a filtered listing, newest first (0007)
+    __table_args__ = (
+        Index("ix_audit_log_action_seq", "action", "seq"),
+        Index("ix_audit_log_username_seq", "username", "seq"),
+        Index("ix_audit_log_target_seq", "target_type", "target_id", "seq"),
+    )
 
     seq: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
     ts: Mapped[str] = mapped_column(String(32), index=True)
@@ -235,6 +242,12 @@ class ClinicalSession(Base):
     """A measurement session of one patient at one station, run by an operator."""
 
     __tablename__ = "clinical_sessions"
+    # keyset pages of the session list, newest first, whole or by patient or status (0007)
+    __table_args__ = (
+        Index("ix_clinical_sessions_created_id", "created_at", "id"),
+        Index("ix_clinical_sessions_patient_created_id", "patient_id", "created_at", "id"),
+        Index("ix_clinical_sessions_status_created_id", "status", "created_at", "id"),
+    )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
     patient_id: Mapped[str] = mapped_column(

@@ -55,8 +55,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "GENESIS_HASH",
-    "ProgressFn",
     "AuditProblem",
+    "ProgressFn",
     "VerifyReport",
     "append",
     "audit_key",
@@ -301,12 +301,12 @@ def list_entries(
         conds.append(AuditEntry.ts >= since.astimezone(dt.UTC).isoformat(timespec="microseconds"))
     if until is not None:
         conds.append(AuditEntry.ts <= until.astimezone(dt.UTC).isoformat(timespec="microseconds"))
-    if conds:
-        count = session.execute(
-            select(func.count()).select_from(AuditEntry).where(*conds)
-        ).scalar_one()
-    else:
-        count = session.execute(select(AuditHead.last_seq).where(AuditHead.id == 1)).scalar()
+    counted = (
+        select(func.count()).select_from(AuditEntry).where(*conds)
+        if conds
+        else select(AuditHead.last_seq).where(AuditHead.id == 1)
+    )
+    count = session.execute(counted).scalar()
     if before_seq is not None:
         conds.append(AuditEntry.seq < before_seq)
     rows = session.execute(

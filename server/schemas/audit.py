@@ -6,7 +6,13 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["AuditEntryPublic", "AuditPage", "AuditProblemPublic", "AuditVerifyPublic"]
+__all__ = [
+    "AuditEntryPublic",
+    "AuditLockPublic",
+    "AuditPage",
+    "AuditProblemPublic",
+    "AuditVerifyPublic",
+]
 
 
 class AuditEntryPublic(BaseModel):
@@ -30,6 +36,10 @@ class AuditPage(BaseModel):
 
     data: list[AuditEntryPublic]
     count: int
+    next_cursor: str | None = Field(
+        default=None,
+        description="pass as ?cursor= for the next page (keyset pagination); null on the last",
+    )
 
 
 class AuditProblemPublic(BaseModel):
@@ -56,3 +66,14 @@ class AuditVerifyPublic(BaseModel):
     warnings: list[str] = Field(
         description="e.g. 'no anchor; a cut tail cannot be detected' (not a problem: ok stays)"
     )
+
+
+class AuditLockPublic(BaseModel):
+    """How long this server held the audit chain's head lock per commit (its last 100 000
+    commits with audit rows, since it started): the time every other station's audited write
+    may wait for it."""
+
+    n: int
+    p50_ms: float
+    p99_ms: float
+    max_ms: float

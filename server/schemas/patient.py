@@ -158,6 +158,10 @@ class PatientsPublic(BaseModel):
 
     data: list[PatientPublic]
     count: int
+    next_cursor: str | None = Field(
+        default=None,
+        description="pass as ?cursor= for the next page (keyset pagination); null on the last",
+    )
 
 
 def rom_deg_to_rad(rom: list[JointRangeDeg] | None) -> list[list[float]] | None:

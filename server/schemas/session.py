@@ -107,6 +107,10 @@ class SessionsPublic(BaseModel):
 
     data: list[SessionPublic]
     count: int
+    next_cursor: str | None = Field(
+        default=None,
+        description="pass as ?cursor= for the next page (keyset pagination); null on the last",
+    )
 
 
 class EventCreate(BaseModel):

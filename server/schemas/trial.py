@@ -124,3 +124,7 @@ class TrialsPublic(BaseModel):
 
     data: list[TrialPublic]
     count: int
+    next_cursor: str | None = Field(
+        default=None,
+        description="pass as ?cursor= for the next page (keyset pagination); null on the last",
+    )

@@ -13,9 +13,17 @@ from pydantic import BeforeValidator, StringConstraints
 from server.api.deps import ClinicianUser, ServicesDep, SessionDep
 from server.api.responses import AUTH, UNAVAILABLE, responses
 from server.api.routing import api_router, light_read
+from server.core.cursor import decode_cursor, encode_cursor
+from server.core.errors import InvalidError
 from server.domain import audit
 from server.domain.anchor import verify_anchored
-from server.schemas.audit import AuditEntryPublic, AuditPage, AuditProblemPublic, AuditVerifyPublic
+from server.schemas.audit import (
+    AuditEntryPublic,
+    AuditLockPublic,
+    AuditPage,
+    AuditProblemPublic,
+    AuditVerifyPublic,
+)
 
 __all__ = ["router"]
 
@@ -51,7 +59,19 @@ def list_audit(
     until: Annotated[IsoDateTime | None, Query(description="UTC, inclusive")] = None,
     skip: Annotated[int, Query(ge=0, le=10_000_000)] = 0,
     limit: Annotated[int, Query(ge=1, le=500)] = 100,
+    cursor: Annotated[
+        str | None,
+        Query(max_length=400, description="the next_cursor of the previous page (keyset)"),
+    ] = None,
 ) -> AuditPage:
+    if skip and cursor is not None:
+        raise InvalidError(
+            ("query", "skip"),
+            f"skip {skip} cannot be combined with a cursor; allowed: skip (offset pages) or "
+            "cursor (keyset pages)",
+        )
+    before = None if cursor is None else decode_cursor(cursor, "audit", (int,))[0]
+
     def utc(t: dt.datetime | None) -> dt.datetime | None:
         if t is None:
             return None
@@ -66,8 +86,11 @@ def list_audit(
         since=utc(since),
         until=utc(until),
         skip=skip,
-        limit=limit,
+        limit=limit + 1,
+        before_seq=before,
     )
+    more = len(rows) > limit
+    rows = rows[:limit]
     return AuditPage(
         data=[
             AuditEntryPublic(
@@ -86,6 +109,7 @@ def list_audit(
             for r in rows
         ],
         count=count,
+        next_cursor=encode_cursor("audit", rows[-1].seq) if more else None,
     )
 
 
@@ -109,4 +133,19 @@ def verify_audit(session: SessionDep, services: ServicesDep, _: ClinicianUser) -
         problems=[AuditProblemPublic.model_validate(p) for p in report.problems],
         anchors=report.anchors,
         warnings=report.warnings,
+    )
+
+
+@router.get(
+    "/lock",
+    response_model=AuditLockPublic,
+    summary="How long this server held the chain's head lock per commit (p50, p99, max)",
+)
+def audit_lock(_: ClinicianUser) -> AuditLockPublic:
+    stats = audit.lock_hold_stats()
+    return AuditLockPublic(
+        n=int(stats["n"]),
+        p50_ms=stats["p50_ms"],
+        p99_ms=stats["p99_ms"],
+        max_ms=stats["max_ms"],
     )

@@ -11,6 +11,8 @@ from pydantic import StringConstraints
 from server.api.deps import ClinicianUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
 from server.api.routing import api_router, light_read
+from server.core.cursor import MAX_LIMIT, decode_cursor, encode_cursor
+from server.core.errors import InvalidError
 from server.crud import patients as crud
 from server.schemas.common import NO_CONTROL_CHARS
 from server.schemas.patient import PatientCreate, PatientPublic, PatientsPublic, PatientUpdate
@@ -33,10 +35,29 @@ def list_patients(
         SearchText | None, Query(description="text contained in the code or the diagnosis")
     ] = None,
     skip: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
-    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = 50,
+    cursor: Annotated[
+        str | None,
+        Query(max_length=400, description="the next_cursor of the previous page (keyset)"),
+    ] = None,
 ) -> PatientsPublic:
-    rows, count = crud.list_patients(session=session, q=q, skip=skip, limit=limit)
-    return PatientsPublic(data=[crud.patient_public(p) for p in rows], count=count)
+    if skip and cursor is not None:
+        raise InvalidError(
+            ("query", "skip"),
+            f"skip {skip} cannot be combined with a cursor; allowed: skip (offset pages) or "
+            "cursor (keyset pages)",
+        )
+    after = None if cursor is None else decode_cursor(cursor, "patients", (str,))[0]
+    rows, count = crud.list_patients(
+        session=session, q=q, skip=skip, limit=limit + 1, after_code=after
+    )
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return PatientsPublic(
+        data=[crud.patient_public(p) for p in rows],
+        count=count,
+        next_cursor=encode_cursor("patients", rows[-1].code) if more else None,
+    )
 
 
 @router.post(

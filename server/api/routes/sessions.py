@@ -3,6 +3,7 @@ clinicians delete."""
 
 from __future__ import annotations
 
+import datetime as dt
 import uuid
 from collections.abc import Mapping
 from typing import Annotated, Any, Literal
@@ -13,6 +14,8 @@ from pydantic import StringConstraints
 from server.api.deps import ClinicianUser, OperatorUser, ServicesDep, SessionDep, ViewerUser
 from server.api.responses import AUTH, CONFLICT, NOT_FOUND, UNAVAILABLE, responses
 from server.api.routing import api_router, light_read
+from server.core.cursor import MAX_LIMIT, decode_cursor, encode_cursor
+from server.core.errors import InvalidError
 from server.crud import sessions as crud
 from server.schemas.common import NO_CONTROL_CHARS
 from server.schemas.session import (
@@ -49,19 +52,46 @@ def list_sessions(
     patient_id: Annotated[uuid.UUID | None, Query()] = None,
     status_: Annotated[Literal["open", "closed"] | None, Query(alias="status")] = None,
     skip: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
-    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = 50,
+    cursor: Annotated[
+        str | None,
+        Query(max_length=400, description="the next_cursor of the previous page (keyset)"),
+    ] = None,
 ) -> SessionsPublic:
+    if skip and cursor is not None:
+        raise InvalidError(
+            ("query", "skip"),
+            f"skip {skip} cannot be combined with a cursor; allowed: skip (offset pages) or "
+            "cursor (keyset pages)",
+        )
+    after = None
+    if cursor is not None:
+        created, sid = decode_cursor(cursor, "sessions", (str, str))
+        try:
+            after = (dt.datetime.fromisoformat(created), sid)
+        except ValueError:
+            raise InvalidError(
+                ("query", "cursor"), f"cursor {cursor[:80]!r} is not a cursor of this list"
+            ) from None
     rows, count = crud.list_sessions(
         session=session,
         patient_id=str(patient_id) if patient_id else None,
         status=status_,
         skip=skip,
-        limit=limit,
+        limit=limit + 1,
+        after=after,
     )
+    more = len(rows) > limit
+    rows = rows[:limit]
     view = services.controller_view()
     return SessionsPublic(
         data=crud.session_publics(session=session, rows=rows, controller=view),
         count=count,
+        next_cursor=(
+            encode_cursor("sessions", rows[-1].created_at.isoformat(), rows[-1].id)
+            if more
+            else None
+        ),
     )
 
 

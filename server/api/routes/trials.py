@@ -22,6 +22,7 @@ from server.api.responses import (
     zip_file,
 )
 from server.api.routing import api_router
+from server.core.cursor import MAX_LIMIT, decode_cursor, encode_cursor
 from server.core.errors import ConflictError, InvalidError
 from server.crud import sessions as sessions_crud
 from server.crud import trials as crud
@@ -94,11 +95,30 @@ def list_trials(
     session: SessionDep,
     _: ViewerUser,
     skip: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
-    limit: Annotated[int, Query(ge=1, le=200)] = 100,
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = 100,
+    cursor: Annotated[
+        str | None,
+        Query(max_length=400, description="the next_cursor of the previous page (keyset)"),
+    ] = None,
 ) -> TrialsPublic:
+    if skip and cursor is not None:
+        raise InvalidError(
+            ("query", "skip"),
+            f"skip {skip} cannot be combined with a cursor; allowed: skip (offset pages) or "
+            "cursor (keyset pages)",
+        )
+    after = None if cursor is None else decode_cursor(cursor, "trials", (int,))[0]
     clinical = sessions_crud.get_session(session=session, session_id=str(session_id))
-    rows, count = crud.list_trials(session=session, clinical=clinical, skip=skip, limit=limit)
-    return TrialsPublic(data=[_public(session, t) for t in rows], count=count)
+    rows, count = crud.list_trials(
+        session=session, clinical=clinical, skip=skip, limit=limit + 1, after_run=after
+    )
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return TrialsPublic(
+        data=[_public(session, t) for t in rows],
+        count=count,
+        next_cursor=encode_cursor("trials", rows[-1].run) if more else None,
+    )
 
 
 @router.get(
