@@ -434,3 +434,58 @@ def test_a_session_bundle_from_before_issue_14_still_serves_as_an_anchor(tmp_pat
         zf.writestr("README", "")
     with pytest.raises(ValueError, match=r"nor sourcedata/session\.json"):
         _archive_anchor(empty)
+
+
+def test_verify_since_anchor_streams_from_it_finds_a_change_after_it_and_shows_progress(
+    settings: Settings, db: Database, limpact_here: Callable[..., _Run]
+) -> None:
+    _run_a_day(settings)  # anchors at start, each close and the stop
+    anchored = _head(db)[0]
+    key = audit.audit_key(settings.secret())
+    with db.writer() as s:  # the next day's rows, not anchored yet
+        for i in range(30):
+            audit.append(session=s, key=key, user=None, action="test.row", target_type="t",
+                         target_id=str(i))  # fmt: skip
+        s.commit()
+    before, after = anchored // 2, anchored + 17
+    with db.engine.begin() as c:
+        _open_the_table(c, db.dialect)
+        for seq in (before, after):
+            c.execute(text("UPDATE audit_log SET reason = 'edited' WHERE seq = :s"), {"s": seq})
+    r = limpact_here(settings, "audit", "verify", "--since-anchor", "--progress-every", "0")
+    assert r.returncode == 1, r.stdout
+    assert f"audit changed: row seq {after} " in r.stdout
+    assert f"row seq {before} " not in r.stdout  # before the anchor: not read again
+    assert "problem(s) in 30 rows" in r.stdout  # only the rows after the anchor were read
+    assert "limpact: verified 30 of 30 rows (100.0 %)" in r.stderr
+    full = limpact_here(settings, "audit", "verify", "--quiet")
+    assert full.returncode == 1 and f"row seq {before} " in full.stdout
+    assert f"row seq {after} " in full.stdout and "limpact: verified" not in full.stderr
+
+
+def test_verify_since_an_anchor_whose_row_was_rewritten_says_so(
+    settings: Settings, db: Database, limpact_here: Callable[..., _Run]
+) -> None:
+    _run_a_day(settings)
+    newest = _head(db)[0]
+    with db.engine.begin() as c:
+        _open_the_table(c, db.dialect)
+        c.execute(text("UPDATE audit_log SET reason = 'edited' WHERE seq = :s"), {"s": newest})
+    r = limpact_here(settings, "audit", "verify", "--since-anchor")
+    assert r.returncode == 1, r.stdout
+    assert f"audit rewritten: row seq {newest} " in r.stdout and "starting anchor" in r.stdout
+
+
+def test_verify_reports_progress_in_batches(settings: Settings, db: Database) -> None:
+    _run_a_day(settings)
+    head = _head(db)[0]
+    seen: list[tuple[int, int]] = []
+    with db.reader() as s:
+        report = audit.verify(
+            session=s,
+            key=audit.audit_key(settings.secret()),
+            batch=3,
+            progress=lambda done, total: seen.append((done, total)),
+        )
+    assert report.ok and report.rows == head
+    assert seen[-1] == (head, head) and [d for d, _ in seen[:-1]] == list(range(3, head + 1, 3))

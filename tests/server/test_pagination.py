@@ -59,9 +59,7 @@ def test_session_list_walk_is_newest_first_once_under_inserts(api: Api) -> None:
     made = [api.session(pid)["id"] for _ in range(7)]
     v = api.as_role("viewer")
     offset = api.client.get(f"/api/v1/sessions?patient_id={pid}&limit=200", headers=v).json()
-    rows = _walk(
-        api, f"/api/v1/sessions?patient_id={pid}", 3, during=lambda _n: api.session(pid)
-    )
+    rows = _walk(api, f"/api/v1/sessions?patient_id={pid}", 3, during=lambda _n: api.session(pid))
     ids = [s["id"] for s in rows]
     assert ids == [s["id"] for s in offset["data"]]  # same order as the offset list
     assert sorted(ids) == sorted(made)  # the sessions opened during the walk are newer

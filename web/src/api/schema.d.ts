@@ -780,6 +780,23 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/audit/lock": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /** How long this server held the chain's head lock per commit (p50, p99, max) */
+        get: operations["audit_lock_api_v1_audit_lock_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/users": {
         parameters: {
             query?: never;
@@ -903,6 +920,22 @@ export interface components {
             row_hash: string;
         };
         /**
+         * AuditLockPublic
+         * @description How long this server held the audit chain's head lock per commit (its last 100 000
+         *     commits with audit rows, since it started): the time every other station's audited write
+         *     may wait for it.
+         */
+        AuditLockPublic: {
+            /** N */
+            n: number;
+            /** P50 Ms */
+            p50_ms: number;
+            /** P99 Ms */
+            p99_ms: number;
+            /** Max Ms */
+            max_ms: number;
+        };
+        /**
          * AuditPage
          * @description A page of audit rows (newest first).
          */
@@ -911,6 +944,11 @@ export interface components {
             data: components["schemas"]["AuditEntryPublic"][];
             /** Count */
             count: number;
+            /**
+             * Next Cursor
+             * @description pass as ?cursor= for the next page (keyset pagination); null on the last
+             */
+            next_cursor?: string | null;
         };
         /**
          * AuditProblemPublic
@@ -1882,6 +1920,11 @@ export interface components {
             data: components["schemas"]["PatientPublic"][];
             /** Count */
             count: number;
+            /**
+             * Next Cursor
+             * @description pass as ?cursor= for the next page (keyset pagination); null on the last
+             */
+            next_cursor?: string | null;
         };
         /**
          * ProtocolBody
@@ -2253,6 +2296,11 @@ export interface components {
             data: components["schemas"]["SessionPublic"][];
             /** Count */
             count: number;
+            /**
+             * Next Cursor
+             * @description pass as ?cursor= for the next page (keyset pagination); null on the last
+             */
+            next_cursor?: string | null;
         };
         /**
          * SignalChannel
@@ -2775,6 +2823,11 @@ export interface components {
             data: components["schemas"]["TrialPublic"][];
             /** Count */
             count: number;
+            /**
+             * Next Cursor
+             * @description pass as ?cursor= for the next page (keyset pagination); null on the last
+             */
+            next_cursor?: string | null;
         };
         /**
          * UserCreate
@@ -3432,6 +3485,8 @@ export interface operations {
                 status?: ("open" | "closed") | null;
                 skip?: number;
                 limit?: number;
+                /** @description the next_cursor of the previous page (keyset) */
+                cursor?: string | null;
             };
             header?: never;
             path?: never;
@@ -4182,6 +4237,8 @@ export interface operations {
                 q?: string | null;
                 skip?: number;
                 limit?: number;
+                /** @description the next_cursor of the previous page (keyset) */
+                cursor?: string | null;
             };
             header?: never;
             path?: never;
@@ -4937,6 +4994,8 @@ export interface operations {
             query?: {
                 skip?: number;
                 limit?: number;
+                /** @description the next_cursor of the previous page (keyset) */
+                cursor?: string | null;
             };
             header?: never;
             path: {
@@ -7331,6 +7390,8 @@ export interface operations {
                 until?: string | null;
                 skip?: number;
                 limit?: number;
+                /** @description the next_cursor of the previous page (keyset) */
+                cursor?: string | null;
             };
             header?: never;
             path?: never;
@@ -7410,6 +7471,62 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["AuditVerifyPublic"];
+                };
+            };
+            /** @description Not logged in, or the session or token has expired */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The role is too low, or a cookie request lacks the CSRF token or comes from another origin */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The database is busy, or the controller is not connected */
+            503: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description A disk is full (the data or the recordings disk): nothing was stored */
+            507: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+        };
+    };
+    audit_lock_api_v1_audit_lock_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["AuditLockPublic"];
                 };
             };
             /** @description Not logged in, or the session or token has expired */

@@ -1,0 +1,157 @@
+"""Ten stations' servers on one PostgreSQL, each with a session's write load: write p99 and the
+chain.
+
+Starts a throwaway PostgreSQL cluster (tests/server/conftest.py ``ThrowawayPostgres``: a Unix
+socket, ``fsync=off`` and ``synchronous_commit=off``, so a commit costs less than on a real
+server's disk; the figures are those of the chain's lock and the server, not of a disk), one
+migrated database and ``--stations`` real ``limpact serve`` processes on it sharing one
+installation key (tests/server/live.py ``LiveServer``; the first ``--controllers`` with their
+simulated controllers, the others ``--no-controller``, which is what 2 cores allow).
+
+Each station then runs, for ``--duration-s``, what an operator does to prepare a session, in a
+loop: create a patient, open a session, store a fit, start the don checklist and confirm each
+step. Every one of these is an audited write (an audit row in the one chain). Printed: the
+write latency p50/p99/max over all stations (target p99 <= 100 ms), per station p99, how long
+each server held the chain's head lock per commit (``GET /audit/lock``: p50/p99/max), and a
+verify of the whole chain at the end.
+
+Usage: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_stations.py [--stations 10]
+[--controllers 2] [--duration-s 60]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import secrets
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from server.db.engine import Database
+from server.domain.audit import audit_key, verify
+from tests.server.conftest import (
+    ThrowawayPostgres,
+    find_postgres_bin,
+    new_postgres_database,
+    postgres_search_path,
+)
+from tests.server.live import FIT, PATIENT, LiveServer
+
+
+def _pct(samples: list[float], q: float) -> float:
+    ordered = sorted(samples)
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))] * 1e3
+
+
+def _load(server: LiveServer, until: float, out: list[float], errors: list[str]) -> None:
+    client = server.api()
+
+    def post(path: str, body: object) -> dict[str, object]:
+        t0 = time.perf_counter()
+        r = client.post(path, json=body)
+        out.append(time.perf_counter() - t0)
+        if r.status_code >= 400:
+            errors.append(f"{server.station} POST {path}: {r.status_code} {r.text[:200]}")
+            raise RuntimeError(errors[-1])
+        result: dict[str, object] = r.json()
+        return result
+
+    n = 0
+    while time.monotonic() < until:
+        n += 1
+        p = post("/patients", {**PATIENT, "code": f"B-{server.station[-6:]}-{n}"})
+        sid = post("/sessions", {"patient_id": p["id"]})["id"]
+        post(f"/sessions/{sid}/fit", FIT)
+        cl = post(f"/sessions/{sid}/checklists", {"kind": "don"})
+        steps = cl["steps"]
+        assert isinstance(steps, list)
+        for step in steps:
+            post(f"/sessions/{sid}/checklists/{cl['id']}/steps/{step['key']}/confirm", {})
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--stations", type=int, default=10)
+    ap.add_argument("--controllers", type=int, default=2)
+    ap.add_argument("--duration-s", type=float, default=60.0)
+    args = ap.parse_args(argv)
+    key = secrets.token_urlsafe(32)
+    work = Path(tempfile.mkdtemp(prefix="bench-stations-"))
+    bindir = find_postgres_bin(postgres_search_path(os.environ))
+    if bindir is None:
+        raise SystemExit("no PostgreSQL binaries found (initdb, pg_ctl)")
+    servers: list[LiveServer] = []
+    with ThrowawayPostgres(bindir) as pg:
+        url = new_postgres_database(pg.url, "stations")
+        try:
+            t0 = time.monotonic()
+            for i in range(args.stations):
+                s = LiveServer(
+                    work / f"station{i}",
+                    station=f"station-{i + 1:02d}",
+                    database_url=url,
+                    secret_key=key,
+                    controller=i < args.controllers,
+                )
+                servers.append(s)
+                s.start(timeout_s=240)
+                print(f"started {s.station} ({time.monotonic() - t0:.0f} s)", file=sys.stderr)
+            samples: dict[str, list[float]] = {s.station: [] for s in servers}
+            errors: list[str] = []
+            until = time.monotonic() + args.duration_s
+            threads = [
+                threading.Thread(target=_load, args=(s, until, samples[s.station], errors))
+                for s in servers
+            ]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            every = [x for v in samples.values() for x in v]
+            print(
+                f"{args.stations} stations ({args.controllers} with controllers) on one "
+                f"PostgreSQL, {args.duration_s:.0f} s of writes: {len(every)} writes "
+                f"({len(every) / args.duration_s:.0f}/s), {len(errors)} errors"
+            )
+            p99 = _pct(every, 0.99)
+            print(
+                f"write latency p50 {statistics.median(every) * 1e3:.1f} ms, p99 {p99:.1f} ms, "
+                f"max {max(every) * 1e3:.1f} ms (target p99 <= 100 ms): "
+                f"{'ok' if p99 <= 100 else 'MISSED'}"
+            )
+            for s in servers:
+                lock = s.api().get("/audit/lock").json()
+                print(
+                    f"  {s.station}: {len(samples[s.station])} writes, p99 "
+                    f"{_pct(samples[s.station], 0.99):.1f} ms; head lock held p50 "
+                    f"{lock['p50_ms']:.2f} ms p99 {lock['p99_ms']:.2f} ms max "
+                    f"{lock['max_ms']:.2f} ms over {lock['n']} commits"
+                )
+            for e in errors[:5]:
+                print(f"  error: {e}")
+            db = Database.open(url, read_cache_rows=0)
+            try:
+                t1 = time.perf_counter()
+                with db.reader() as session:
+                    report = verify(session=session, key=audit_key(key))
+                took = time.perf_counter() - t1
+            finally:
+                db.close()
+            print(
+                f"chain: {report.rows} rows, verify ok={report.ok} in {took:.2f} s"
+                + "".join(f"\n  {p.message}" for p in report.problems[:5])
+            )
+        finally:
+            for s in reversed(servers):
+                with contextlib.suppress(Exception):
+                    s.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
