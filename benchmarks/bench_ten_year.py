@@ -15,7 +15,9 @@ page deep in the past costs what the first page costs:
 Then ``verify`` of the newest day: :func:`server.domain.anchor.verify_anchored` with
 ``since_anchor`` (from the anchor the seed wrote at the start of the newest day), and the time
 of a full verify when ``--full-verify`` is given. Targets: p99 <= 50 ms, verify of the newest
-day <= 5 s. One run; the machine is shared (2 cores), so figures are of that run only.
+day <= 5 s. One run; the machine is shared (2 cores), so figures are of that run only; the
+CPU time this process spent per request is printed beside each, as a figure the other loads of
+the machine change less (the database server's CPU is not in it).
 
 Usage::
 
@@ -136,17 +138,21 @@ def main(argv: list[str] | None = None) -> int:
         for name, url_of in cases.items():
             for _ in range(10):
                 assert client.get(url_of(), headers=headers).status_code == 200
-            samples = []
+            samples, cpu = [], []
             for _ in range(args.requests):
                 url = url_of()
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 r = client.get(url, headers=headers)
                 samples.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
                 if r.status_code != 200:
                     raise SystemExit(f"{url}: {r.status_code} {r.text[:200]}")
             p50, p99, top = _percentiles(samples)
             worst = max(worst, p99)
-            print(f"  {name:30s} p50 {p50:6.1f} ms  p99 {p99:6.1f} ms  max {top:6.1f} ms")
+            print(
+                f"  {name:30s} p50 {p50:6.1f} ms  p99 {p99:6.1f} ms  max {top:6.1f} ms  "
+                f"(this process's CPU per request: p50 {statistics.median(cpu) * 1e3:5.1f} ms)"
+            )
         print(f"worst p99 {worst:.1f} ms (target <= 50 ms): {'ok' if worst <= 50 else 'MISSED'}")
 
         anchor_key = services.anchor.key

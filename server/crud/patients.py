@@ -158,9 +158,10 @@ def list_patients(
     skip: int = 0,
     limit: int = 50,
     after_code: str | None = None,
+    with_count: bool = True,
 ) -> tuple[list[Patient], int]:
     """Patients whose code or diagnosis contains ``q`` (case-insensitive), by code, and how
-    many match in all.
+    many match in all (-1 without ``with_count``: a cursor page does not count again).
 
     ``after_code`` (keyset pagination) keeps the codes after it: the page is one range scan of
     the code's unique index however deep it is."""
@@ -173,7 +174,11 @@ def list_patients(
                 func.lower(func.coalesce(Patient.diagnosis, "")).like(pattern, escape="\\"),
             )
         )
-    count = session.execute(select(func.count()).select_from(Patient).where(*conds)).scalar_one()
+    count = (
+        session.execute(select(func.count()).select_from(Patient).where(*conds)).scalar_one()
+        if with_count
+        else -1
+    )
     if after_code is not None:
         conds.append(Patient.code > after_code)
     rows = session.execute(

@@ -474,9 +474,10 @@ def list_sessions(
     skip: int = 0,
     limit: int = 50,
     after: tuple[dt.datetime, str] | None = None,
+    with_count: bool = True,
 ) -> tuple[list[ClinicalSession], int]:
     """Sessions, newest first (then by id, descending), optionally of one patient and/or status,
-    and how many match in all.
+    and how many match in all (-1 without ``with_count``: a cursor page does not count again).
 
     ``after`` (keyset pagination): the ``(created_at, id)`` of the previous page's last row;
     the page is the rows after it in this order (one range scan of the indexes of 0007)."""
@@ -485,9 +486,13 @@ def list_sessions(
         conds.append(ClinicalSession.patient_id == patient_id)
     if status is not None:
         conds.append(ClinicalSession.status == status)
-    count = session.execute(
-        select(func.count()).select_from(ClinicalSession).where(*conds)
-    ).scalar_one()
+    count = (
+        session.execute(
+            select(func.count()).select_from(ClinicalSession).where(*conds)
+        ).scalar_one()
+        if with_count
+        else -1
+    )
     if after is not None:
         conds.append(tuple_(ClinicalSession.created_at, ClinicalSession.id) < after)
     rows = session.execute(

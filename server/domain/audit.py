@@ -275,14 +275,15 @@ def list_entries(
     skip: int = 0,
     limit: int = 100,
     before_seq: int | None = None,
+    with_count: bool = True,
 ) -> tuple[list[AuditEntry], int]:
     """Rows matching every given filter, newest first, and how many match in all.
 
     ``action`` matches exactly or as a prefix ending in ``.`` (``"patient."``); ``since`` and
     ``until`` bound the UTC time (inclusive). ``before_seq`` (keyset pagination) keeps the rows
-    older than that seq; the count is of every row matching the filters. Without any filter it
-    is the head's seq (every seq from 1 to it is a row of an intact chain), not a count of ten
-    million rows.
+    older than that seq; the count is of every row matching the filters (-1 without
+    ``with_count``: a cursor page does not count again). Without any filter it is the head's
+    seq (every seq from 1 to it is a row of an intact chain), not a count of ten million rows.
     """
     conds = []
     if action:
@@ -306,7 +307,7 @@ def list_entries(
         if conds
         else select(AuditHead.last_seq).where(AuditHead.id == 1)
     )
-    count = session.execute(counted).scalar()
+    count = session.execute(counted).scalar() if with_count else -1
     if before_seq is not None:
         conds.append(AuditEntry.seq < before_seq)
     rows = session.execute(

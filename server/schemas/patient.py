@@ -157,7 +157,10 @@ class PatientsPublic(BaseModel):
     """A page of patients and how many match in all."""
 
     data: list[PatientPublic]
-    count: int
+    count: int = Field(
+        description="how many match in all; -1 on a cursor page (not counted again: the first "
+        "page has it)"
+    )
     next_cursor: str | None = Field(
         default=None,
         description="pass as ?cursor= for the next page (keyset pagination); null on the last",

@@ -25,6 +25,8 @@ def _walk(api: Api, path: str, limit: int, *, during: Any = None) -> list[dict[s
         assert r.status_code == 200, r.text
         body = r.json()
         assert len(body["data"]) <= limit
+        if "/trials" not in path:  # a cursor page does not count again; the first page does
+            assert (body["count"] == -1) == (cursor is not None), body["count"]
         rows += body["data"]
         cursor = body["next_cursor"]
         if cursor is None:

@@ -88,6 +88,7 @@ def list_audit(
         skip=skip,
         limit=limit + 1,
         before_seq=before,
+        with_count=cursor is None,
     )
     more = len(rows) > limit
     rows = rows[:limit]

@@ -49,7 +49,12 @@ def list_patients(
         )
     after = None if cursor is None else decode_cursor(cursor, "patients", (str,))[0]
     rows, count = crud.list_patients(
-        session=session, q=q, skip=skip, limit=limit + 1, after_code=after
+        session=session,
+        q=q,
+        skip=skip,
+        limit=limit + 1,
+        after_code=after,
+        with_count=cursor is None,
     )
     more = len(rows) > limit
     rows = rows[:limit]

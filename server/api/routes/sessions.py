@@ -80,6 +80,7 @@ def list_sessions(
         skip=skip,
         limit=limit + 1,
         after=after,
+        with_count=cursor is None,
     )
     more = len(rows) > limit
     rows = rows[:limit]
