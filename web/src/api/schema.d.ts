@@ -942,7 +942,10 @@ export interface components {
         AuditPage: {
             /** Data */
             data: components["schemas"]["AuditEntryPublic"][];
-            /** Count */
+            /**
+             * Count
+             * @description how many match in all; -1 on a cursor page (not counted again: the first page has it)
+             */
             count: number;
             /**
              * Next Cursor
@@ -1918,7 +1921,10 @@ export interface components {
         PatientsPublic: {
             /** Data */
             data: components["schemas"]["PatientPublic"][];
-            /** Count */
+            /**
+             * Count
+             * @description how many match in all; -1 on a cursor page (not counted again: the first page has it)
+             */
             count: number;
             /**
              * Next Cursor
@@ -2294,7 +2300,10 @@ export interface components {
         SessionsPublic: {
             /** Data */
             data: components["schemas"]["SessionPublic"][];
-            /** Count */
+            /**
+             * Count
+             * @description how many match in all; -1 on a cursor page (not counted again: the first page has it)
+             */
             count: number;
             /**
              * Next Cursor
