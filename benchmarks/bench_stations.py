@@ -15,6 +15,10 @@ write latency p50/p99/max over all stations (target p99 <= 100 ms), per station 
 each server held the chain's head lock per commit (``GET /audit/lock``: p50/p99/max), and a
 verify of the whole chain at the end.
 
+Before that, in this process: the head lock's hold with ``--lock-writers`` processes (10)
+writing a patient and its audit row each, with the chain row appended first in the transaction
+(the lock held through all of it, as before issue 16) and last (at the commit, as now).
+
 Usage: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_stations.py [--stations 10]
 [--controllers 2] [--duration-s 60]``
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import multiprocessing
 import os
 import secrets
 import statistics
@@ -31,8 +36,13 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
+
+from sqlalchemy import func, select
 
 from server.db.engine import Database
+from server.db.models import Patient
+from server.domain import audit
 from server.domain.audit import audit_key, verify
 from tests.server.conftest import (
     ThrowawayPostgres,
@@ -74,11 +84,73 @@ def _load(server: LiveServer, until: float, out: list[float], errors: list[str])
             post(f"/sessions/{sid}/checklists/{cl['id']}/steps/{step['key']}/confirm", {})
 
 
+def _lock_writer(url: str, key: str, mode: str, seconds: float, w: int, out: Any) -> None:
+    """One writer process of :func:`lock_ab`: its commits, hold and wait times (s)."""
+    db = Database.open(url, read_cache_rows=0)
+    akey = audit_key(key)
+    stop = time.monotonic() + seconds
+    n = 0
+    try:
+        while time.monotonic() < stop:
+            n += 1
+            with db.writer() as s:
+                if mode == "first":
+                    audit.append(session=s, key=akey, user=None, action="bench.row",
+                                 target_type="patient", defer=False)  # fmt: skip
+                s.add(
+                    Patient(
+                        code=f"L{mode[0]}-{w}-{n}", birth_year=1960, sex="female",
+                        body_mass_kg=70.0, height_m=1.7, affected_side="left",
+                    )
+                )  # fmt: skip
+                s.flush()
+                s.execute(select(func.count()).select_from(Patient)).scalar_one()
+                if mode == "last":
+                    audit.append(session=s, key=akey, user=None, action="bench.row",
+                                 target_type="patient")  # fmt: skip
+                s.commit()
+    finally:
+        db.close()
+    held, wait = audit.LOCK_STATS.snapshot()
+    out.put((n, held, wait))
+
+
+def lock_ab(url: str, key: str, writers: int, seconds: float) -> None:
+    """The head lock's hold with ``writers`` processes, each a loop of transactions of a
+    patient's insert, a read and its audit row: the chain row appended first (the lock held
+    through the whole transaction, as before issue 16) and last (at the commit, as now)."""
+    ctx = multiprocessing.get_context("fork")
+    for mode in ("first", "last"):
+        out = ctx.Queue()
+        procs = [
+            ctx.Process(target=_lock_writer, args=(url, key, mode, seconds, w, out))
+            for w in range(writers)
+        ]
+        for p in procs:
+            p.start()
+        results = [out.get(timeout=seconds + 120) for _ in procs]
+        for p in procs:
+            p.join()
+        commits = sum(r[0] for r in results)
+        held = [x for r in results for x in r[1]]
+        wait = [x for r in results for x in r[2]]
+        print(
+            f"head lock, {writers} writer processes, chain row {mode}: {commits} commits "
+            f"({commits / seconds:.0f}/s), held p50 {statistics.median(held) * 1e3:.2f} ms p99 "
+            f"{_pct(held, 0.99):.2f} ms max {max(held) * 1e3:.2f} ms; waited for it p50 "
+            f"{statistics.median(wait) * 1e3:.2f} ms p99 {_pct(wait, 0.99):.2f} ms",
+            flush=True,
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--stations", type=int, default=10)
     ap.add_argument("--controllers", type=int, default=2)
     ap.add_argument("--duration-s", type=float, default=60.0)
+    ap.add_argument("--lock-writers", type=int, default=10, help="processes of the lock A/B")
+    ap.add_argument("--lock-s", type=float, default=15.0, help="seconds of each lock run")
+    ap.add_argument("--lock-only", action="store_true", help="only the in-process lock A/B")
     args = ap.parse_args(argv)
     key = secrets.token_urlsafe(32)
     work = Path(tempfile.mkdtemp(prefix="bench-stations-"))
@@ -88,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     servers: list[LiveServer] = []
     with ThrowawayPostgres(bindir) as pg:
         url = new_postgres_database(pg.url, "stations")
+        lock_ab(url, key, args.lock_writers, args.lock_s)
+        if args.lock_only:
+            return 0
         try:
             t0 = time.monotonic()
             for i in range(args.stations):
@@ -130,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"  {s.station}: {len(samples[s.station])} writes, p99 "
                     f"{_pct(samples[s.station], 0.99):.1f} ms; head lock held p50 "
                     f"{lock['p50_ms']:.2f} ms p99 {lock['p99_ms']:.2f} ms max "
-                    f"{lock['max_ms']:.2f} ms over {lock['n']} commits"
+                    f"{lock['max_ms']:.2f} ms over {lock['n']} commits; waited for it p50 "
+                    f"{lock['wait_p50_ms']:.2f} ms p99 {lock['wait_p99_ms']:.2f} ms"
                 )
             for e in errors[:5]:
                 print(f"  error: {e}")

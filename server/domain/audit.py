@@ -20,8 +20,8 @@ so it is taken as late and held as briefly as possible: :func:`append` only queu
 the session, and the session's ``before_commit`` event (:func:`write_pending`) flushes the
 transaction's own changes, then locks and advances the head in one statement
 (``UPDATE audit_head SET last_seq = last_seq + n ... RETURNING``), computes the HMACs, inserts
-the rows and stores the head hash; the commit follows. The lock is held for three short
-statements and the commit (docs/scale.md has the measured hold times;
+the rows and stores the head hash (one statement on PostgreSQL); the commit follows. The lock
+is held for two short statements and the commit (docs/scale.md has the measured hold times;
 :func:`lock_hold_stats` reports this process's).
 ``seq`` is not part of the hashed content: it is the position, which the chain itself checks.
 
@@ -181,7 +181,7 @@ def write_pending(session: Session) -> int:
         return 0
     session.flush()  # the caller's own rows go first, before the head is locked
     n = len(pending)
-    t0 = time.perf_counter()
+    asked = time.perf_counter()
     last_seq, prev = session.execute(
         update(AuditHead)
         .where(AuditHead.id == 1)
@@ -189,8 +189,10 @@ def write_pending(session: Session) -> int:
         .returning(AuditHead.last_seq, AuditHead.last_hash)
         .execution_options(synchronize_session=False)
     ).one()
+    locked = time.perf_counter()  # the statement's answer: the lock is ours
     if session.info.get(_LOCKED_AT) is None:
-        session.info[_LOCKED_AT] = t0
+        session.info[_LOCKED_AT] = locked
+        LOCK_STATS.add_wait(locked - asked)
     seq = int(last_seq) - n
     rows = []
     for key, entry in pending:
@@ -200,49 +202,70 @@ def write_pending(session: Session) -> int:
         entry.prev_hash = prev
         entry.row_hash = prev = row_hash(key, entry)
         rows.append({c: getattr(entry, c) for c in _COLUMNS})
-    session.execute(insert(AuditEntry), rows)
-    session.execute(
+    head = (
         update(AuditHead)
         .where(AuditHead.id == 1)
         .values(last_hash=prev)
         .execution_options(synchronize_session=False)
     )
+    if session.get_bind().dialect.name == "postgresql":
+        # one round trip: the rows go in as a CTE of the head's update
+        session.execute(head.add_cte(insert(AuditEntry).values(rows).cte("rows")))
+    else:
+        session.execute(insert(AuditEntry), rows)
+        session.execute(head)
     return n
 
 
 class _LockStats:
-    """The last hold times of the chain's head lock in this process (seconds)."""
+    """The last hold times of the chain's head lock in this process, and how long it waited
+    for it (seconds). The hold is from the answer of the ``UPDATE`` that takes the lock to the
+    end of the commit; the wait is that ``UPDATE``'s round trip (waiting for another writer's
+    commit, and the statement itself)."""
 
     def __init__(self, keep: int = 100_000) -> None:
         self._lock = threading.Lock()
         self._held: deque[float] = deque(maxlen=keep)
+        self._wait: deque[float] = deque(maxlen=keep)
 
     def add(self, held_s: float) -> None:
         with self._lock:
             self._held.append(held_s)
 
-    def snapshot(self) -> list[float]:
+    def add_wait(self, wait_s: float) -> None:
         with self._lock:
-            return list(self._held)
+            self._wait.append(wait_s)
+
+    def snapshot(self) -> tuple[list[float], list[float]]:
+        with self._lock:
+            return list(self._held), list(self._wait)
 
     def clear(self) -> None:
         with self._lock:
             self._held.clear()
+            self._wait.clear()
 
 
 LOCK_STATS = _LockStats()
 
 
 def lock_hold_stats() -> dict[str, float]:
-    """How long this process held the head lock per commit: n, p50_ms, p99_ms, max_ms."""
-    held = sorted(LOCK_STATS.snapshot())
-    if not held:
-        return {"n": 0, "p50_ms": 0.0, "p99_ms": 0.0, "max_ms": 0.0}
+    """How long this process held the head lock per commit (n, p50_ms, p99_ms, max_ms) and
+    waited for it (wait_p50_ms, wait_p99_ms, wait_max_ms)."""
+    held, wait = (sorted(x) for x in LOCK_STATS.snapshot())
 
-    def q(f: float) -> float:
-        return held[min(len(held) - 1, int(f * len(held)))] * 1e3
+    def q(xs: list[float], f: float) -> float:
+        return xs[min(len(xs) - 1, int(f * len(xs)))] * 1e3 if xs else 0.0
 
-    return {"n": len(held), "p50_ms": q(0.5), "p99_ms": q(0.99), "max_ms": held[-1] * 1e3}
+    return {
+        "n": len(held),
+        "p50_ms": q(held, 0.5),
+        "p99_ms": q(held, 0.99),
+        "max_ms": q(held, 1.0),
+        "wait_p50_ms": q(wait, 0.5),
+        "wait_p99_ms": q(wait, 0.99),
+        "wait_max_ms": q(wait, 1.0),
+    }
 
 
 @event.listens_for(Session, "before_commit")

@@ -80,3 +80,6 @@ class AuditLockPublic(BaseModel):
     p50_ms: float
     p99_ms: float
     max_ms: float
+    wait_p50_ms: float = Field(description="waiting for the lock (another writer's commit)")
+    wait_p99_ms: float
+    wait_max_ms: float

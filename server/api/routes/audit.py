@@ -144,9 +144,4 @@ def verify_audit(session: SessionDep, services: ServicesDep, _: ClinicianUser) -
 )
 def audit_lock(_: ClinicianUser) -> AuditLockPublic:
     stats = audit.lock_hold_stats()
-    return AuditLockPublic(
-        n=int(stats["n"]),
-        p50_ms=stats["p50_ms"],
-        p99_ms=stats["p99_ms"],
-        max_ms=stats["max_ms"],
-    )
+    return AuditLockPublic.model_validate({**stats, "n": int(stats["n"])})
