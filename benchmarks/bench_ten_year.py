@@ -38,6 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from fastapi.testclient import TestClient
+from pydantic import SecretStr
 from sqlalchemy import func, select
 
 from server.app import create_app
@@ -68,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = Settings(
         data_dir=work,
         database_url=args.database_url,
-        secret_key=secret,
+        secret_key=SecretStr(secret),
         argon2_time_cost=1,
         argon2_memory_kib=8,
         argon2_parallelism=1,
