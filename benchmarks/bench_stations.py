@@ -151,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lock-writers", type=int, default=10, help="processes of the lock A/B")
     ap.add_argument("--lock-s", type=float, default=15.0, help="seconds of each lock run")
     ap.add_argument("--lock-only", action="store_true", help="only the in-process lock A/B")
+    ap.add_argument("--start-timeout-s", type=float, default=600.0)
     args = ap.parse_args(argv)
     key = secrets.token_urlsafe(32)
     work = Path(tempfile.mkdtemp(prefix="bench-stations-"))
@@ -160,22 +161,38 @@ def main(argv: list[str] | None = None) -> int:
     servers: list[LiveServer] = []
     with ThrowawayPostgres(bindir) as pg:
         url = new_postgres_database(pg.url, "stations")
-        lock_ab(url, key, args.lock_writers, args.lock_s)
+        if args.lock_s > 0:
+            lock_ab(url, key, args.lock_writers, args.lock_s)
         if args.lock_only:
             return 0
         try:
             t0 = time.monotonic()
             for i in range(args.stations):
-                s = LiveServer(
-                    work / f"station{i}",
-                    station=f"station-{i + 1:02d}",
-                    database_url=url,
-                    secret_key=key,
-                    controller=i < args.controllers,
+                servers.append(
+                    LiveServer(
+                        work / f"station{i}",
+                        station=f"station-{i + 1:02d}",
+                        database_url=url,
+                        secret_key=key,
+                        controller=i < args.controllers,
+                    )
                 )
-                servers.append(s)
-                s.start(timeout_s=240)
-                print(f"started {s.station} ({time.monotonic() - t0:.0f} s)", file=sys.stderr)
+            failed: list[str] = []
+
+            def up(s: LiveServer) -> None:
+                try:
+                    s.start(timeout_s=args.start_timeout_s)
+                    print(f"started {s.station} ({time.monotonic() - t0:.0f} s)", file=sys.stderr)
+                except Exception as exc:  # reported below
+                    failed.append(f"{s.station}: {exc}")
+
+            starting = [threading.Thread(target=up, args=(s,)) for s in servers]
+            for t in starting:  # at once: on a shared machine one at a time takes minutes each
+                t.start()
+            for t in starting:
+                t.join()
+            if failed:
+                raise SystemExit("servers did not start: " + "; ".join(failed))
             samples: dict[str, list[float]] = {s.station: [] for s in servers}
             errors: list[str] = []
             until = time.monotonic() + args.duration_s

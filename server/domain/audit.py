@@ -281,7 +281,9 @@ def _after_commit(session: Session) -> None:
 
 
 @event.listens_for(Session, "after_soft_rollback")
-def _after_rollback(session: Session, _previous: Any) -> None:
+def _after_rollback(session: Session, previous: Any) -> None:
+    if previous.nested:  # a savepoint's rollback: the transaction's rows stay queued
+        return
     session.info.pop(_LOCKED_AT, None)
     session.info.pop(_PENDING, None)
 
