@@ -10,7 +10,7 @@ another writer committed could not write at all). pysqlite's own transaction han
 SQLAlchemy documentation recommends for SQLite.
 
 PostgreSQL needs nothing of that: readers do not block, and the audit append locks the head row
-with ``SELECT ... FOR UPDATE``.
+at the commit (``UPDATE audit_head ... RETURNING``; server/domain/audit.py).
 
 The pool keeps as many connections as requests can query at once (the worker-thread pool's 40
 threads; a request holds its connection until its response is sent). A smaller pool closed
