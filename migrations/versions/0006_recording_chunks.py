@@ -6,7 +6,7 @@ installation can export, replay or analyse the trial, also when the recording st
 gone (docs/recordings.md).
 
 Revision ID: 0006
-Revises: 0003
+Revises: 0005
 Create Date: 2026-12-22
 """
 
@@ -20,7 +20,7 @@ from alembic import op
 from server.db.models import UTCDateTime
 
 revision: str = "0006"
-down_revision: str | None = "0003"
+down_revision: str | None = "0005"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

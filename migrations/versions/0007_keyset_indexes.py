@@ -7,7 +7,7 @@ by ``seq`` newest first, filtered by action, user name or target. The patient li
 unique ``code`` and a session's trials by the unique ``(session_id, run)``: both have theirs.
 
 Revision ID: 0007
-Revises: 0003
+Revises: 0006
 Create Date: 2026-12-22
 """
 
@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from alembic import op
 
 revision: str = "0007"
-down_revision: str | None = "0003"
+down_revision: str | None = "0006"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

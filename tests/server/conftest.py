@@ -460,7 +460,7 @@ class Api:
         body = {**PATIENT, "code": f"P-{uuid.uuid4().hex[:8]}", **over}
         r = self.client.post("/api/v1/patients", json=body, headers=self.as_role("clinician"))
         assert r.status_code == 201, r.text
-        return r.json()
+        return dict(r.json())
 
     def session(self, patient_id: str | None = None) -> dict[str, Any]:
         pid = patient_id or self.patient()["id"]
@@ -468,7 +468,7 @@ class Api:
             "/api/v1/sessions", json={"patient_id": pid}, headers=self.as_role("operator")
         )
         assert r.status_code == 201, r.text
-        return r.json()
+        return dict(r.json())
 
     def audit_actions(self) -> list[str]:
         r = self.client.get("/api/v1/audit?limit=500", headers=self.as_role("admin"))
