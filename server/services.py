@@ -1,7 +1,8 @@
 """The objects one server process shares between requests, and how they are built: the
-database (migrated, the built-in protocols stored, unfinished trials of a dead server closed),
-hashing, keys, the rate limit, the token cache, the controller's station monitor and
-supervisor, and the trial manager.
+database (migrated, the built-in protocols stored, unfinished trials of a dead server closed,
+the station's row registered and kept fresh: docs/stations.md), hashing, keys, the rate
+limit, the token cache, the controller's station monitor and supervisor, and the trial
+manager.
 
 :class:`AppServices` also holds the rules the routes call, each in one place: the controller's
 view (status, readiness), its audited commands (e-stop, reset, return to range, restart), the
@@ -25,7 +26,7 @@ import shlex
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -45,6 +46,7 @@ from server.crud import auth as auth_crud
 from server.crud import fits as fits_crud
 from server.crud import protocols as protocols_crud
 from server.crud import sessions as sessions_crud
+from server.crud import stations as stations_crud
 from server.crud import users as users_crud
 from server.crud.protocols import seed_builtins
 from server.crud.sessions import ControllerView
@@ -57,7 +59,9 @@ from server.db.models import (
     Patient,
     SessionEvent,
     SessionStatus,
+    Trial,
     User,
+    new_id,
     utcnow,
 )
 from server.domain import audit
@@ -70,6 +74,7 @@ from server.station.monitor import (
     StationSnapshot,
     take_station_lock,
 )
+from server.station.registry import StationRegistry
 from server.station.supervisor import ControllerSupervisor, RestartRefusedError
 from server.trials.dryruns import DryRunCache, DryRunner, dry_run_for
 from server.trials.manager import TrialManager
@@ -204,6 +209,9 @@ class AppServices:
     server_lock: int | None = None  # fd of <data dir>/server.lock while this process serves
     auth_cache: AuthCache = field(default_factory=AuthCache)
     started_monotonic: float = field(default_factory=time.monotonic)
+    #: This start of the server (``stations.server_id``, ``trials.server_id``).
+    server_id: str = field(default_factory=new_id)
+    registry: StationRegistry | None = None  # the station's row (docs/stations.md)
 
     @classmethod
     def build(cls, settings: Settings, db: Database) -> AppServices:
@@ -266,10 +274,67 @@ class AppServices:
     def controller_view(self) -> ControllerView:
         """The controller's connection and fault state, as a session's readiness reads it."""
         if self.monitor is None:
-            return ControllerView.unknown()
+            return ControllerView(connected=False, latched_fault=False, station=self.station)
         snap = self.monitor.snapshot()
         return ControllerView(
-            connected=snap.attached and snap.alive, latched_fault=snap.latched_fault
+            connected=snap.attached and snap.alive,
+            latched_fault=snap.latched_fault,
+            station=self.station,
+            safety_state=snap.safety_state,
+            faults=snap.faults,
+        )
+
+    @property
+    def station(self) -> str:
+        """This server's station (its shared-memory name)."""
+        return self.settings.station
+
+    def controller_views(self, session: Session) -> Callable[[str], ControllerView]:
+        """The controller view of a station by name, for the readiness of its sessions: this
+        server's live view for its own station, the station's row (written by its own
+        server; "cannot be known" when that server is offline) for another. Each station is
+        read once per call of this."""
+        own = self.controller_view()
+        seen: dict[str, ControllerView] = {}
+
+        def view(station: str) -> ControllerView:
+            if station == self.station:
+                return own
+            if station not in seen:
+                seen[station] = stations_crud.controller_view_of(session=session, station=station)
+            return seen[station]
+
+        return view
+
+    def station_report(self) -> stations_crud.StationReport:
+        """What this server reports of its station in the row's refresh (the registry's
+        thread): the monitor's snapshot (never waits), the trial it runs and its session,
+        else the newest session open at the station, and that session's operator."""
+        snap = self.station_snapshot()
+        trial_id = self.trials.active_trial_id() if self.trials is not None else None
+        session_id = operator = None
+        with self.db.reader() as s:
+            if trial_id is not None:
+                got = s.execute(
+                    select(Trial.session_id, User.username)
+                    .join(User, User.id == Trial.started_by)
+                    .where(Trial.id == trial_id)
+                ).first()
+                if got is not None:
+                    session_id, operator = str(got[0]), str(got[1])
+            if session_id is None:
+                newest = stations_crud.newest_open_session(session=s, station=self.station)
+                if newest is not None:
+                    session_id, operator = newest
+        return stations_crud.StationReport(
+            controller_alive=snap.attached and snap.alive,
+            safety_state=snap.safety_state,
+            mode=snap.mode,
+            latched_fault=snap.latched_fault,
+            faults=snap.faults,
+            session_id=session_id,
+            trial_id=trial_id,
+            operator_username=operator,
         )
 
     # ------------------------------------------------------------------ controller commands
@@ -663,8 +728,19 @@ def build_services(
         # And one server per station: a second one would beat, command and adopt the
         # controller of a server that is alive (server/station/monitor.py, take_station_lock).
         station_lock = take_station_lock(settings.station, settings.data_dir)
+        # The station's row, with this start's server id, before anything of its trials; a
+        # database error is logged, never fatal (server/station/registry.py).
+        services.registry = StationRegistry(
+            db,
+            station=settings.station,
+            backend=settings.backend,
+            report=services.station_report,
+            server_id=services.server_id,
+        )
+        services.registry.register()
         _recover_trials(services)
         services.monitor = StationMonitor(settings.station, station_lock=station_lock)
+        services.monitor.companions.append(services.registry)
         services.trials = TrialManager(services)
     if controller_command is not None:
         services.supervisor = ControllerSupervisor(

@@ -24,6 +24,7 @@ from server.api.routes import (
     protocols,
     results,
     sessions,
+    stations,
     status,
     stream,
     trials,
@@ -52,5 +53,6 @@ api_routers: tuple[APIRouter, ...] = tuple(
         users,
         stream,
         viewer,
+        stations,
     )
 )

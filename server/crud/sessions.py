@@ -3,12 +3,18 @@
 A session may run trials when (1) a fit is recorded, (2) the newest don checklist is complete
 and no doff checklist was started after it, and (3) the controller is connected with no latched
 fault (state not FAULT or ESTOP). :func:`readiness` says which of these block.
+
+The controller is the one of the station that owns the session (``sessions.station``): the
+caller passes a :class:`ControllerView` or a function giving the view of a station by name
+(the server's live view for its own station, the ``stations`` row for another,
+server/crud/stations.py; docs/stations.md). A station whose state cannot be known blocks with
+that reason.
 """
 
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -35,6 +41,7 @@ from server.schemas.session import EventPublic, Readiness, SessionPublic
 
 __all__ = [
     "ControllerView",
+    "ControllerViews",
     "add_event",
     "add_note",
     "close_session",
@@ -54,15 +61,51 @@ __all__ = [
 
 @dataclass(frozen=True)
 class ControllerView:
-    """What readiness needs to know about the controller."""
+    """What readiness needs to know about the controller of a station.
+
+    ``station``: whose (None: this server's, unnamed); ``remote``: read from the station's
+    row, written by its own server, not seen live here; ``cannot_know_why``: set when the
+    state cannot be known (the station's server is offline), then it blocks with this text."""
 
     connected: bool
     latched_fault: bool
+    station: str | None = None
+    remote: bool = False
+    cannot_know_why: str | None = None
+    safety_state: str | None = None
+    faults: tuple[str, ...] = ()
 
     @classmethod
     def unknown(cls) -> ControllerView:
         """No controller information (not connected)."""
         return cls(connected=False, latched_fault=False)
+
+    @classmethod
+    def cannot_know(cls, station: str, why: str) -> ControllerView:
+        """Station ``station``'s state cannot be known (``why``, in words)."""
+        return cls(
+            connected=False, latched_fault=False, station=station, remote=True, cannot_know_why=why
+        )
+
+    def blocking(self) -> str | None:
+        """What of the controller blocks a trial, in words (None: nothing)."""
+        at = f" at station {self.station}" if self.remote and self.station else ""
+        if self.cannot_know_why is not None:
+            return self.cannot_know_why
+        if not self.connected:
+            return "controller not connected" + at
+        if self.latched_fault:
+            detail = ", ".join(self.faults) or self.safety_state or ""
+            return "controller fault latched" + at + (f" ({detail})" if at and detail else "")
+        return None
+
+
+#: A view for every session, or a function giving the view of the station a session is at.
+ControllerViews = ControllerView | Callable[[str], ControllerView]
+
+
+def _view_for(controller: ControllerViews, station: str) -> ControllerView:
+    return controller if isinstance(controller, ControllerView) else controller(station)
 
 
 def _snapshot(s: ClinicalSession) -> dict[str, Any]:
@@ -386,10 +429,9 @@ def _readiness(
         blocking.append("no fit recorded")
     if not don_ok:
         blocking.append("don checklist not complete")
-    if not controller.connected:
-        blocking.append("controller not connected")
-    elif controller.latched_fault:
-        blocking.append("controller fault latched")
+    held = controller.blocking()
+    if held is not None:
+        blocking.append(held)
     return Readiness(
         fit_recorded=fit,
         don_complete=don_ok,
@@ -397,23 +439,30 @@ def _readiness(
         no_latched_fault=controller.connected and not controller.latched_fault,
         ready=not blocking,
         blocking=blocking,
+        station=controller.station,
+        controller_source=(
+            "unknown"
+            if controller.cannot_know_why is not None
+            else ("station_row" if controller.remote else "live")
+        ),
     )
 
 
 def readiness(
-    *, session: Session, clinical: ClinicalSession, controller: ControllerView
+    *, session: Session, clinical: ClinicalSession, controller: ControllerViews
 ) -> Readiness:
-    """Whether trials may start in this session, and what blocks them."""
+    """Whether trials may start in this session, and what blocks them (the controller: the
+    one of the session's station, see the module doc)."""
     fit = (
         session.execute(select(Fit.id).where(Fit.session_id == clinical.id).limit(1)).first()
         is not None
     )
     cls = _checklist_times(session, [clinical.id]).get(clinical.id, [])
-    return _readiness(clinical.status, fit, cls, controller)
+    return _readiness(clinical.status, fit, cls, _view_for(controller, clinical.station))
 
 
 def session_publics(
-    *, session: Session, rows: list[ClinicalSession], controller: ControllerView
+    *, session: Session, rows: list[ClinicalSession], controller: ControllerViews
 ) -> list[SessionPublic]:
     """The API views of several sessions, with two queries whatever their number."""
     if not rows:
@@ -433,7 +482,8 @@ def session_publics(
     out = []
     for c in rows:
         code, name, has_fit = facts[c.id]
-        ready = _readiness(c.status, has_fit, by_session.get(c.id, []), controller)
+        view = _view_for(controller, c.station)
+        ready = _readiness(c.status, has_fit, by_session.get(c.id, []), view)
         state = (
             "closed"
             if c.status != SessionStatus.OPEN
@@ -460,7 +510,7 @@ def session_publics(
 
 
 def session_public(
-    *, session: Session, clinical: ClinicalSession, controller: ControllerView
+    *, session: Session, clinical: ClinicalSession, controller: ControllerViews
 ) -> SessionPublic:
     """The API view of a session with its readiness."""
     return session_publics(session=session, rows=[clinical], controller=controller)[0]

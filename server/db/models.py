@@ -8,8 +8,10 @@ Tables: ``users``, ``auth_sessions`` (browser sessions and bearer tokens, stored
 hashes), ``audit_log`` + ``audit_head`` (the hash-chained, append-only audit trail; database
 triggers refuse UPDATE and DELETE of ``audit_log``), ``patients``, ``clinical_sessions``,
 ``fits``, ``checklists`` + ``checklist_steps``, ``session_events``, ``protocols`` (named,
-versioned perturbation protocols; a version that has been run is locked) and ``trials`` (one run
-of a protocol version in a session, with its outcome and its recording's metadata).
+versioned perturbation protocols; a version that has been run is locked), ``trials`` (one run
+of a protocol version in a session, with its outcome and its recording's metadata) and
+``stations`` (each station of the installation as its running server last reported it:
+docs/stations.md).
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ __all__ = [
     "Protocol",
     "SessionEvent",
     "SessionStatus",
+    "Station",
     "StepStatus",
     "Trial",
     "TrialStatus",
@@ -380,3 +383,37 @@ class Trial(Base):
     recording_complete: Mapped[bool] = mapped_column(Boolean, default=False)
     recording_sha256: Mapped[str | None] = mapped_column(String(64))
     recording_bytes: Mapped[int | None] = mapped_column(BigInteger)
+    #: The station that ran it and the identity of its server then (``stations.server_id``);
+    #: None on rows written before stations were recorded.
+    station: Mapped[str | None] = mapped_column(String(32), index=True)
+    server_id: Mapped[str | None] = mapped_column(String(36))
+
+
+class Station(Base):
+    """A station of the installation (one ``limpact serve`` and its controller), as its
+    running server reports it about once a second (docs/stations.md).
+
+    ``name`` is the shared-memory station name. ``server_id`` is made afresh at each start of
+    its server; ``last_seen_at`` is the server's liveness (a row not refreshed for a few
+    seconds is offline). The controller's state is the server's view of it; ``session_id`` is
+    the session whose trial it runs, else the newest session open at the station.
+    """
+
+    __tablename__ = "stations"
+
+    name: Mapped[str] = mapped_column(String(32), primary_key=True)
+    server_id: Mapped[str] = mapped_column(String(36))
+    host: Mapped[str] = mapped_column(String(255))
+    pid: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[dt.datetime]
+    last_seen_at: Mapped[dt.datetime] = mapped_column(index=True)
+    stopped_at: Mapped[dt.datetime | None]
+    backend: Mapped[str] = mapped_column(String(8))  # sim | daq
+    controller_alive: Mapped[bool] = mapped_column(Boolean, default=False)
+    safety_state: Mapped[str | None] = mapped_column(String(16))
+    mode: Mapped[str | None] = mapped_column(String(16))
+    latched_fault: Mapped[bool] = mapped_column(Boolean, default=False)
+    faults: Mapped[str] = mapped_column(String(500), default="")
+    session_id: Mapped[str | None] = mapped_column(String(36))
+    trial_id: Mapped[str | None] = mapped_column(String(36))
+    operator_username: Mapped[str | None] = mapped_column(String(64))

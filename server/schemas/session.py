@@ -82,6 +82,11 @@ class Readiness(BaseModel):
     no_latched_fault: bool
     ready: bool
     blocking: list[str]
+    #: The station whose controller was read (the session's), and from where: ``live`` (this
+    #: server's own monitor), ``station_row`` (the station's row, written by its own server
+    #: within the last few seconds) or ``unknown`` (its server is offline: not ready).
+    station: str | None = None
+    controller_source: Literal["live", "station_row", "unknown"] = "live"
 
 
 class SessionPublic(BaseModel):

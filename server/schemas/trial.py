@@ -117,6 +117,10 @@ class TrialPublic(BaseModel):
     recording_sha256: str | None
     recording_bytes: int | None
     events: list[dict[str, Any]]
+    #: The station that ran it and its server's id at the time (None: recorded before
+    #: stations were; docs/stations.md).
+    station: str | None = None
+    server_id: str | None = None
 
 
 class TrialsPublic(BaseModel):

@@ -72,6 +72,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -480,6 +481,13 @@ def _raise_thread_priority() -> str:
     return granted
 
 
+class _Companion(Protocol):
+    """Something that starts and stops with the monitor."""
+
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+
+
 class StationMonitor:
     """Heartbeat, telemetry figures and commands of one station (see the module doc)."""
 
@@ -509,12 +517,15 @@ class StationMonitor:
         self._estop: _EstopLatch | None = None
         self._estop_lock = threading.Lock()
         self._send_lock = threading.Lock()
+        #: Things started and stopped with the monitor, on threads of their own (the
+        #: station's database row: server/station/registry.py).
+        self.companions: list[_Companion] = []
         self._reset_stats()
 
     # ---- lifetime -----------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start the monitor thread."""
+        """Start the monitor thread (and its companions)."""
         if self._thread is not None:
             return
         self._stop.clear()
@@ -522,9 +533,15 @@ class StationMonitor:
             target=self._run, name=f"station-{self.station}", daemon=True
         )
         self._thread.start()
+        for c in self.companions:
+            c.start()
 
     def stop(self) -> None:
-        """Stop the thread, detach, and release the station lock (if it holds it)."""
+        """Stop the companions and the thread, detach, and release the station lock (if it
+        holds it)."""
+        for c in self.companions:
+            with contextlib.suppress(Exception):
+                c.stop()
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)

@@ -1,12 +1,14 @@
 """Trials of the server's station: interlocks, start, progress, abort, outcome, crash recovery.
 
 One trial at a time per station. :meth:`TrialManager.start` checks the interlocks (the
-session is open, a fit is recorded, the don checklist is complete, the controller is alive and
-has no latched fault, no other trial is under way), checks the protocol against the session's
-patient limits, compiles it from the arm's current pose, stores the trial (``starting``),
-then hands it to a :class:`server.trials.runner.TrialRunner` (limits, program buffer, arm, start,
-recording). A refusal at any step is audited and explained, and leaves nothing stored: the
-trial row is deleted again, the half-written recording too.
+session is one of this server's station (docs/stations.md: another station's is refused,
+naming both), the session is open, a fit is recorded, the don checklist is complete, the
+controller is alive and has no latched fault, no other trial is under way), checks the
+protocol against the session's patient limits, compiles it from the arm's current pose,
+stores the trial (``starting``, with this station and server id), then hands it to a
+:class:`server.trials.runner.TrialRunner` (limits, program buffer, arm, start, recording).
+A refusal at any step is audited and explained, and leaves nothing stored: the trial row is
+deleted again, the half-written recording too.
 
 Before anything is sent to the station, the protocol is dry-run on the patient's arm
 (:mod:`server.trials.dryruns`; an operator's earlier dry-run of the same version and fit is reused):
@@ -102,7 +104,13 @@ from server.trials.runner import TrialResult, TrialRunner, TrialStartError
 if TYPE_CHECKING:  # the services hold the trial manager: a real import would climb a layer
     from server.services import AppServices
 
-__all__ = ["PENDING_DIR", "TrialManager", "recorded_progress", "trial_public"]
+__all__ = [
+    "PENDING_DIR",
+    "TrialManager",
+    "other_station_progress",
+    "recorded_progress",
+    "trial_public",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -141,6 +149,8 @@ def trial_public(t: Trial, protocol: Protocol) -> TrialPublic:
         recording_sha256=t.recording_sha256,
         recording_bytes=t.recording_bytes,
         events=list(t.events or []),
+        station=t.station,
+        server_id=t.server_id,
     )
 
 
@@ -254,7 +264,8 @@ class TrialManager:
             protocol = get_protocol(session=s, protocol_id=protocol_id)
             body = ProtocolBody.model_validate(protocol.body)
             status = clinical.status
-            ready = readiness(session=s, clinical=clinical, controller=svc.controller_view())
+            ready = readiness(session=s, clinical=clinical, controller=svc.controller_views(s))
+            session_station = clinical.station
             fit = s.execute(
                 select(Fit)
                 .where(Fit.session_id == session_id)
@@ -278,7 +289,12 @@ class TrialManager:
                 reason=reason,
             )
 
-        # 2. interlocks
+        # 2. interlocks; first: a session is run only by the server of its own station
+        if session_station != svc.station:
+            refuse(
+                f"session {session_id} is open at station {session_station}; this is station "
+                f"{svc.station}: start its trials from station {session_station}'s console"
+            )
         if self._active is not None and self._active.runner.result is None:
             refuse(f"trial {self._active.trial_id} is under way on this station")
         if status != SessionStatus.OPEN:
@@ -476,6 +492,8 @@ class TrialManager:
                 ],
                 n_samples=program.n_samples,
                 controller_pid=controller_pid,
+                station=svc.station,
+                server_id=svc.server_id,
                 recording_path="",
                 recording_complete=False,
             )
@@ -664,6 +682,8 @@ class TrialManager:
                 reason=reason,
             )
         assert t is not None
+        if t.station is not None and t.station != self.services.station:
+            return other_station_progress(session, t)
         snap = self.services.monitor.snapshot() if self.services.monitor is not None else None
         return recorded_progress(t, snap.safety_state if snap is not None else None)
 
@@ -765,6 +785,20 @@ class TrialManager:
             a.runner.wait(timeout_s)
         with contextlib.suppress(Exception):
             self._flush_pending()
+
+
+def other_station_progress(session: Session, t: Trial) -> TrialProgress:
+    """The progress of a trial another station ran or runs, from the record: its safety state
+    as that station's server last reported it; a trial still under way says where it runs
+    (its live progress is that station's server's to tell)."""
+    from server.crud.stations import controller_view_of
+
+    view = controller_view_of(session=session, station=t.station or "")
+    p = recorded_progress(t, view.safety_state if view.cannot_know_why is None else None)
+    if t.status in UNFINISHED:
+        known = view.cannot_know_why or "ask its server for the live progress"
+        p.reason = f"running at station {t.station}; not final ({known})"
+    return p
 
 
 def recorded_progress(t: Trial, safety_state: str | None) -> TrialProgress:

@@ -1,4 +1,9 @@
-"""Recovery at start-up: close the trials a dead server left unfinished.
+"""Recovery at start-up: close the trials a dead server of this station left unfinished.
+
+Only this station's trials are touched (``trials.station``; a row written before trials
+recorded their station falls back to its session's station): the server holds the station's
+lock, so no other server of this station runs, and a trial another station runs now (on its
+controller, recorded in its data directory) is never closed from here (docs/stations.md).
 
 Trials still ``starting``/``running`` belong to a server that died, or whose outcome could not
 be stored (a pending-outcome file: the trial is closed with that outcome). Their recordings are
@@ -13,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import and_, or_, select
 from sqlalchemy.exc import OperationalError
 
 from controller.control.safety import SafetyState
@@ -104,7 +109,13 @@ def _recover(services: AppServices, client: LinkClient | None, data_dir: Path) -
                 .join(ClinicalSession, ClinicalSession.id == Trial.session_id)
                 .where(
                     Trial.status.in_(UNFINISHED),
-                    ClinicalSession.station == services.settings.station,
+                    or_(
+                        Trial.station == services.settings.station,
+                        and_(
+                            Trial.station.is_(None),
+                            ClinicalSession.station == services.settings.station,
+                        ),
+                    ),
                 )
             ).scalars()
         )

@@ -1,5 +1,9 @@
 """Clinical sessions and their events: viewers read; operators open, change and close;
-clinicians delete."""
+clinicians delete.
+
+A session opens at the station of the server it is opened on; its readiness and state come
+from that station (this server's live view for its own, the station's row for another's:
+docs/stations.md)."""
 
 from __future__ import annotations
 
@@ -58,7 +62,7 @@ def list_sessions(
         skip=skip,
         limit=limit,
     )
-    view = services.controller_view()
+    view = services.controller_views(session)
     return SessionsPublic(
         data=crud.session_publics(session=session, rows=rows, controller=view),
         count=count,
@@ -80,7 +84,9 @@ def create_session(
         notes=body.notes,
     )
     session.commit()
-    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
+    return crud.session_public(
+        session=session, clinical=s, controller=services.controller_views(session)
+    )
 
 
 @router.get(
@@ -91,7 +97,9 @@ def get_session(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> SessionPublic:
     s = crud.get_session(session=session, session_id=str(session_id))
-    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
+    return crud.session_public(
+        session=session, clinical=s, controller=services.controller_views(session)
+    )
 
 
 @router.get(
@@ -105,7 +113,9 @@ def get_readiness(
     session_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> Readiness:
     s = crud.get_session(session=session, session_id=str(session_id))
-    return crud.readiness(session=session, clinical=s, controller=services.controller_view())
+    return crud.readiness(
+        session=session, clinical=s, controller=services.controller_views(session)
+    )
 
 
 @router.patch(
@@ -131,7 +141,9 @@ def update_session(
         operator_id=str(body.operator_id) if body.operator_id else None,
     )
     session.commit()
-    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
+    return crud.session_public(
+        session=session, clinical=s, controller=services.controller_views(session)
+    )
 
 
 @router.post(
@@ -153,7 +165,9 @@ def close_session(
     )
     session.commit()
     services.anchor_audit("session.close")  # the head, with this close, outside the database
-    return crud.session_public(session=session, clinical=s, controller=services.controller_view())
+    return crud.session_public(
+        session=session, clinical=s, controller=services.controller_views(session)
+    )
 
 
 @router.delete(

@@ -37,7 +37,12 @@ from server.schemas.trial import (
     TrialsPublic,
 )
 from server.services import AppServices
-from server.trials.manager import TrialManager, recorded_progress, trial_public
+from server.trials.manager import (
+    TrialManager,
+    other_station_progress,
+    recorded_progress,
+    trial_public,
+)
 
 __all__ = ["router"]
 
@@ -76,7 +81,13 @@ def start_trial(
     session_id: uuid.UUID, body: TrialCreate, user: OperatorUser, services: ServicesDep
 ) -> TrialPublic:
     with services.db.reader() as s:  # 404 before anything else
-        sessions_crud.get_session(session=s, session_id=str(session_id))
+        clinical = sessions_crud.get_session(session=s, session_id=str(session_id))
+        at = clinical.station
+    if services.trials is None and at != services.station:  # say the station first
+        raise ConflictError(
+            f"session {session_id} is open at station {at}; this is station "
+            f"{services.station}: start its trials from station {at}'s console"
+        )
     manager = _manager(services)
     t = manager.start(session_id=str(session_id), protocol_id=str(body.protocol_id), actor=user)
     with services.db.reader() as s:
@@ -118,7 +129,10 @@ def trial_progress(
     trial_id: uuid.UUID, session: SessionDep, services: ServicesDep, _: ViewerUser
 ) -> TrialProgress:
     if services.trials is None:
-        return recorded_progress(_trial(session, trial_id), None)
+        t = _trial(session, trial_id)
+        if t.station is not None and t.station != services.station:
+            return other_station_progress(session, t)
+        return recorded_progress(t, None)
     return services.trials.progress(session=session, trial_id=str(trial_id))
 
 
