@@ -13,6 +13,7 @@
   import Protocols from "./pages/Protocols.svelte";
   import Results from "./pages/Results.svelte";
   import Station from "./pages/Station.svelte";
+  import Stations from "./pages/Stations.svelte";
   import Viewer from "./pages/Viewer.svelte";
   import Users from "./pages/Users.svelte";
   import Audit from "./pages/Audit.svelte";
@@ -28,6 +29,7 @@
     { path: "/protocols", label: "Protocols", role: "viewer" },
     { path: "/results", label: "Results", role: "viewer" },
     { path: "/station", label: "Station", role: "viewer" },
+    { path: "/stations", label: "Stations", role: "viewer" },
     { path: "/viewer", label: "3D view", role: "viewer" },
     { path: "/users", label: "Users", role: "admin" },
     { path: "/audit", label: "Audit log", role: "clinician" },
@@ -67,6 +69,8 @@
         <Results />
       {:else if top === "station"}
         <Station />
+      {:else if top === "stations"}
+        <Stations />
       {:else if top === "viewer"}
         <Viewer />
       {:else if top === "users"}

@@ -870,6 +870,23 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/stations": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /** Every station of the installation: online or offline, its controller, its session */
+        get: operations["list_stations_api_v1_stations_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
 }
 export type webhooks = Record<string, never>;
 export interface components {
@@ -2087,6 +2104,14 @@ export interface components {
             ready: boolean;
             /** Blocking */
             blocking: string[];
+            /** Station */
+            station?: string | null;
+            /**
+             * Controller Source
+             * @default live
+             * @enum {string}
+             */
+            controller_source: "live" | "station_row" | "unknown";
         };
         /**
          * ReadinessPublic
@@ -2263,6 +2288,79 @@ export interface components {
             unit: string;
             /** Values */
             values: (number | null)[];
+        };
+        /**
+         * StationPublic
+         * @description One station as its server last reported it, and whether that server is online.
+         *
+         *     ``state`` is ``online`` while the server refreshed the row within ``fresh_within_s``,
+         *     else ``offline`` (``stopped_at`` set: it stopped cleanly). The controller fields are that
+         *     server's view; ``session_id``/``patient_code`` name the session whose trial runs there
+         *     (``trial_id``), else the newest session open at the station.
+         */
+        StationPublic: {
+            /** Name */
+            name: string;
+            /**
+             * State
+             * @enum {string}
+             */
+            state: "online" | "offline";
+            /** This Server */
+            this_server: boolean;
+            /** Server Id */
+            server_id: string;
+            /** Host */
+            host: string;
+            /** Pid */
+            pid: number;
+            /** Backend */
+            backend: string;
+            /**
+             * Started At
+             * Format: date-time
+             */
+            started_at: string;
+            /**
+             * Last Seen At
+             * Format: date-time
+             */
+            last_seen_at: string;
+            /** Last Seen Age S */
+            last_seen_age_s: number;
+            /** Stopped At */
+            stopped_at: string | null;
+            /** Controller Alive */
+            controller_alive: boolean;
+            /** Safety State */
+            safety_state: string | null;
+            /** Mode */
+            mode: string | null;
+            /** Latched Fault */
+            latched_fault: boolean;
+            /** Faults */
+            faults: string[];
+            /** Session Id */
+            session_id: string | null;
+            /** Patient Code */
+            patient_code: string | null;
+            /** Trial Id */
+            trial_id: string | null;
+            /** Operator Username */
+            operator_username: string | null;
+        };
+        /**
+         * StationsPublic
+         * @description Every station known to the database, by name; ``fresh_within_s`` is the liveness
+         *     window (a station not seen for longer is offline).
+         */
+        StationsPublic: {
+            /** Data */
+            data: components["schemas"]["StationPublic"][];
+            /** Count */
+            count: number;
+            /** Fresh Within S */
+            fresh_within_s: number;
         };
         /**
          * StatusPublic
@@ -2681,6 +2779,10 @@ export interface components {
             events: {
                 [key: string]: unknown;
             }[];
+            /** Station */
+            station?: string | null;
+            /** Server Id */
+            server_id?: string | null;
         };
         /**
          * TrialSignals
@@ -7927,6 +8029,62 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["ViewerScenePublic"];
+                };
+            };
+            /** @description Not logged in, or the session or token has expired */
+            401: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The role is too low, or a cookie request lacks the CSRF token or comes from another origin */
+            403: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description The database is busy, or the controller is not connected */
+            503: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+            /** @description A disk is full (the data or the recordings disk): nothing was stored */
+            507: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
+                };
+            };
+        };
+    };
+    list_stations_api_v1_stations_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["StationsPublic"];
                 };
             };
             /** @description Not logged in, or the session or token has expired */
