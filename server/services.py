@@ -280,8 +280,6 @@ class AppServices:
             connected=snap.attached and snap.alive,
             latched_fault=snap.latched_fault,
             station=self.station,
-            safety_state=snap.safety_state,
-            faults=snap.faults,
         )
 
     @property

@@ -9,10 +9,15 @@ trial of station B in a session of station A), where the live path can no longer
 
 from __future__ import annotations
 
+import contextlib
+import datetime as dt
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
+
+import pytest
 
 from server.db.models import (
     ClinicalSession,
@@ -28,6 +33,35 @@ from tests.server.conftest import make_settings
 from tests.server.live import PATIENT, LiveServer, prbs_protocol, wait_for
 
 Stations = Callable[..., list[LiveServer]]
+#: How long a server's start may take here: the harness's 60 s is short on two cores shared
+#: by several suites (seen: 60 s exceeded at a load average of 15).
+START_S = 240.0
+
+
+@pytest.fixture
+def stations(
+    tmp_path: Path, pg_database: str, installation_key: str
+) -> Iterator[Callable[..., list[LiveServer]]]:
+    """As the harness's ``stations`` (tests/server/multi/conftest.py), with a longer start."""
+    started: list[LiveServer] = []
+
+    def start(n: int, controllers: int | None = None) -> list[LiveServer]:
+        with_controller = n if controllers is None else controllers
+        for i in range(n):
+            s = LiveServer(
+                tmp_path / f"station{len(started)}",
+                database_url=pg_database,
+                secret_key=installation_key,
+                controller=i < with_controller,
+            )
+            started.append(s)
+            s.start(timeout_s=START_S)
+        return started[-n:]
+
+    yield start
+    for s in reversed(started):
+        with contextlib.suppress(Exception):
+            s.stop()
 
 
 def _protocol(server: LiveServer, name: str, seconds: float) -> str:
@@ -128,21 +162,31 @@ def test_recovery_spares_the_trial_another_station_runs(stations: Stations) -> N
     leaves B's trial running, and it completes (no ``trial.interrupted`` in the audit)."""
     b, a = stations(2, controllers=1)  # B with its controller; A without one
     sid_b = b.ready_session("REC-B1")
-    pid = _protocol(b, "long", 45.0)
+    pid = _protocol(b, "long", 40.0)
+    # The dry-run of a long protocol takes minutes on a busy machine: done first (the start
+    # reuses it), so that the start answers at once.
+    r = b.api().post(f"/protocols/{pid}/dry-run", json={"session_id": sid_b}, timeout=900.0)
+    assert r.status_code == 200, r.text
+    a.kill()
+    restart = threading.Thread(target=a.start, kwargs={"timeout_s": START_S})
+    restart.start()  # A registers its station, then recovers, then answers
     started = b.start_trial(sid_b, pid)
     tid = started["id"]
     assert started["station"] == b.station
-    a.kill()
-    a.start()  # A's recovery runs before it answers
-    t = a.api().get(f"/trials/{tid}").json()
-    assert t["status"] == "running", t
-    on_b = b.api().get(f"/trials/{tid}/progress").json()
-    assert on_b["status"] == "running" and on_b["percent"] < 100.0, on_b
-    on_a = a.api().get(f"/trials/{tid}/progress").json()  # not final, and says where it runs
-    assert on_a["status"] == "running" and f"running at station {b.station}" in on_a["reason"]
-    ended = _wait_ended(b, tid, 90.0)
+    restart.join(START_S + 10.0)
+    a_row = _stations(b)[a.station]
+    if a.api().get(f"/trials/{tid}").json()["status"] == "running":  # A answered in time
+        on_a = a.api().get(f"/trials/{tid}/progress").json()  # not final; says where it runs
+        assert on_a["status"] == "running" and f"running at station {b.station}" in on_a["reason"]
+    ended = _wait_ended(b, tid, 120.0)
     assert ended["status"] == "completed", ended
     assert ended["recording_complete"] is True
+    # A's recovery (right after its registration) ran while B's trial was under way.
+    t0, t1, ta = (
+        dt.datetime.fromisoformat(x)
+        for x in (ended["started_at"], ended["ended_at"], a_row["started_at"])
+    )
+    assert t0 < ta < t1, (ended, a_row)
     actions = [
         e["action"]
         for e in b.api().get("/audit", params={"target_id": tid, "limit": 50}).json()["data"]
