@@ -104,7 +104,7 @@
             {#if r.state === "online" && r.latched_fault}
               <span class="tag fault-tag">fault latched</span>
             {/if}
-            {#if r.faults.length > 0}
+            {#if r.state === "online" && r.faults.length > 0}
               <div class="faults">{r.faults.join(", ")}</div>
             {/if}
           </td>
