@@ -7,7 +7,7 @@ know the key. An existing database gets it at its next start, once its key has b
 against the audit trail (server/domain/installation.py).
 
 Revision ID: 0005
-Revises: 0003
+Revises: 0004
 Create Date: 2026-12-22
 """
 
@@ -21,7 +21,7 @@ from alembic import op
 from server.db.models import UTCDateTime
 
 revision: str = "0005"
-down_revision: str | None = "0003"
+down_revision: str | None = "0004"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
