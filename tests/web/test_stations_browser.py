@@ -45,10 +45,11 @@ def _other_station(console: Console) -> tuple[Database, StationRegistry]:
 
 def test_stations_page_lists_every_station_read_only(page: Page, console: Console) -> None:
     errors: list[str] = []
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     db, reg = _other_station(console)
     try:
         login(page, console, "viewer")  # the lowest role sees it
+        # (the login page's own 401 from /auth/me before the login is not an error of the page)
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         page.get_by_role("link", name="Stations").click()
         expect(page.get_by_role("heading", name="Stations")).to_be_visible()
         own = page.get_by_role("row").filter(has_text=console.server.station)

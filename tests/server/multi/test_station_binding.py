@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import secrets
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -199,7 +200,9 @@ def test_recovery_closes_only_this_stations_trials(tmp_path: Path, pg_database: 
     """Rows as the old code could leave them: a trial of station B in a session of station A
     (defect 1), a trial of A from before trials recorded their station, one of A's own. The
     recovery of A closes the last two and leaves B's."""
-    settings = make_settings(tmp_path / "data", pg_database, station="stA")
+    settings = make_settings(
+        tmp_path / "data", pg_database, station="stA", secret_key=secrets.token_urlsafe(32)
+    )
     services = build_services(settings, monitor=False)
     try:
         with services.db.writer() as s:
