@@ -101,9 +101,11 @@ def test_session_views_take_the_same_queries_for_one_session_as_for_many(api: Ap
             statements.append(statement)
 
     event.listen(api.services.db.engine, "before_cursor_execute", count)
-    view = sessions_crud.ControllerView.unknown()  # as the routes see it here (no monitor)
     try:
         with api.services.db.reader() as s:
+            # the views of the stations as the routes see them (here: no monitor; every session
+            # is at this server's own station, whose view takes no query)
+            view = api.services.controller_views(s)
             rows, _ = sessions_crud.list_sessions(session=s, limit=1)
             statements.clear()
             one = sessions_crud.session_publics(session=s, rows=rows, controller=view)
