@@ -117,7 +117,10 @@ def test_an_estop_during_a_controller_stall_stops_it_the_moment_it_runs_again(
             f"SIGCONT the controller was in ESTOP at tick +{ticks_to_safe} of its resumed "
             f"loop, {ms_to_safe:.1f} ms after SIGCONT (valves {vals[k, i_valves].tolist()} V)"
         )
-        assert ticks_to_safe == 0, f"ESTOP at resumed tick +{ticks_to_safe}: {states[: k + 1]}"
+        # +0, unless the SIGSTOP caught a tick between its mailbox read and its publication
+        # (likelier on a loaded machine): that tick is finished and published first, as it was
+        # computed, and the next one, the first to read the mailbox after the stall, is ESTOP
+        assert ticks_to_safe <= 1, f"ESTOP at resumed tick +{ticks_to_safe}: {states[: k + 1]}"
         assert ms_to_safe < 100.0
         assert np.all(vals[k, i_valves] == 0.0)
         assert not (states[k:] == SafetyState.RUNNING).any()
