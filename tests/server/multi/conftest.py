@@ -4,7 +4,8 @@
 suite starts, or ``LIMPACT_TEST_POSTGRES_URL``); ``installation_key`` is the key all stations of
 the installation share; ``stations(n, controllers=k)`` starts ``n`` real ``limpact serve``
 processes on that database (the first ``k`` with their simulated controllers) and stops them
-all at the end of the test.
+all at the end of the test. A start may take a while on a loaded 2-core machine (each server
+imports everything and migrates): the bound is ``start_timeout_s``, 240 s unless given.
 """
 
 from __future__ import annotations
@@ -41,7 +42,9 @@ def stations(
 ) -> Iterator[Callable[..., list[LiveServer]]]:
     started: list[LiveServer] = []
 
-    def start(n: int, controllers: int | None = None, **kw: object) -> list[LiveServer]:
+    def start(
+        n: int, controllers: int | None = None, start_timeout_s: float = 240.0, **kw: object
+    ) -> list[LiveServer]:
         with_controller = n if controllers is None else controllers
         servers = []
         for i in range(n):
@@ -53,7 +56,7 @@ def stations(
                 **kw,  # type: ignore[arg-type]
             )
             started.append(s)
-            servers.append(s.start())
+            servers.append(s.start(timeout_s=start_timeout_s))
         return servers
 
     yield start

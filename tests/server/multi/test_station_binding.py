@@ -9,16 +9,13 @@ trial of station B in a session of station A), where the live path can no longer
 
 from __future__ import annotations
 
-import contextlib
 import datetime as dt
 import secrets
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-
-import pytest
 
 from server.db.models import (
     ClinicalSession,
@@ -34,35 +31,8 @@ from tests.server.conftest import make_settings
 from tests.server.live import PATIENT, LiveServer, prbs_protocol, wait_for
 
 Stations = Callable[..., list[LiveServer]]
-#: How long a server's start may take here: the harness's 60 s is short on two cores shared
-#: by several suites (seen: 60 s exceeded at a load average of 15).
+#: How long a server's restart may take here (the harness's start bound, for the same reason).
 START_S = 240.0
-
-
-@pytest.fixture
-def stations(
-    tmp_path: Path, pg_database: str, installation_key: str
-) -> Iterator[Callable[..., list[LiveServer]]]:
-    """As the harness's ``stations`` (tests/server/multi/conftest.py), with a longer start."""
-    started: list[LiveServer] = []
-
-    def start(n: int, controllers: int | None = None) -> list[LiveServer]:
-        with_controller = n if controllers is None else controllers
-        for i in range(n):
-            s = LiveServer(
-                tmp_path / f"station{len(started)}",
-                database_url=pg_database,
-                secret_key=installation_key,
-                controller=i < with_controller,
-            )
-            started.append(s)
-            s.start(timeout_s=START_S)
-        return started[-n:]
-
-    yield start
-    for s in reversed(started):
-        with contextlib.suppress(Exception):
-            s.stop()
 
 
 def _protocol(server: LiveServer, name: str, seconds: float) -> str:
