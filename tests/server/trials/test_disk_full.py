@@ -111,7 +111,8 @@ def _wait_playing(api: Api, tid: str, percent: float) -> None:
 
 def _actions(api: Api, trial_id: str) -> list[str]:
     with api.services.db.reader() as s:
-        rows = s.execute(select(AuditEntry).where(AuditEntry.target_id == trial_id)).scalars()
+        q = select(AuditEntry).where(AuditEntry.target_id == trial_id).order_by(AuditEntry.seq)
+        rows = s.execute(q).scalars()
         return [e.action for e in rows]
 
 
@@ -237,6 +238,7 @@ def test_abort_stops_what_the_station_plays_after_the_trial_ended(settings: Sett
         runner.recorder._file.close()  # the recording breaks
         assert runner.wait(10.0) is not None
         assert runner.result is not None and "may still be playing" in runner.result.reason
+        assert _finish(live, tid)["status"] == "failed"  # the outcome is stored first
         assert _status(live)["controller"]["safety_state"] == "RUNNING"
         r = live.client.post(f"/api/v1/trials/{tid}/abort", json={"reason": "stop it"}, headers=h)
         assert r.status_code == 200, r.text
