@@ -196,8 +196,10 @@ class LiveServer:
                                      stderr=self._log)  # fmt: skip
         wait_for(self._healthy, timeout_s, "the server")
         self.served = True
-        token = httpx.post(
-            f"{self.base}/auth/token", data={"username": self.username, "password": self.password}
+        token = httpx.post(  # the password hash takes seconds when ten servers start at once
+            f"{self.base}/auth/token",
+            data={"username": self.username, "password": self.password},
+            timeout=60.0,
         ).json()["access_token"]
         self.client = httpx.Client(
             base_url=self.base, headers={"Authorization": f"Bearer {token}"}, timeout=30.0
