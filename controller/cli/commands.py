@@ -8,6 +8,7 @@ import time it loads the standard library only (the control stack when a command
     limpact sim torque-bandwidth --amplitude 1 --amplitude 5 ... [--bits 14] [--plot FILE.png]
     limpact sim gravity [--json]
     limpact sim cycloid --joint N --amplitude 1.3 --max-velocity 6.5 [--json]
+    limpact sim endpoint [--lines 28] [--seed N] [--plot FILE.png] [--json]
     limpact controller [--backend sim|daq] [--station NAME] [--config FILE] [--seconds S]
                        [--pacing METHOD] [--spin-us US] [--cpu N] [--no-realtime] [--json]
     limpact doctor [--seconds N] [--json] [--pacing METHOD] [--spin-us US] [--cpu N]
@@ -142,6 +143,40 @@ def _print_cycloid(r: dict[str, Any]) -> None:
     )
 
 
+def _print_endpoint(r: dict[str, Any]) -> None:
+    p = r["paper"]
+    print(
+        f"Endpoint accuracy along {len(r['lines'])} rails (Section V-E), closed loop in zero "
+        f"impedance, seed {r['seed']}; predicted, nothing calibrated on it"
+    )
+    rows = [
+        [
+            ln["line"],
+            ln["stroke_mm"],
+            ln["travel_mm"],
+            f"{ln['deviation_mm']:.3f}",
+            f"{ln['max_distance_mm']:.3f}",
+            f"{ln['max_estimate_error_mm']:.2f}",
+            ln["max_rail_force_n"],
+        ]
+        for ln in r["lines"]
+    ]
+    headers = ["line", "stroke mm", "travel mm", "deviation mm", "max dist mm", "max err mm"]
+    print(_table([*headers, "max force N"], rows))
+    print(
+        "deviation: std of the distance to the SVD line; max err: estimated vs true endpoint; "
+        "force: rail on the endpoint"
+    )
+    d = r["deviation_mm"]
+    print(
+        f"deviation: mean {d['mean']:.3f} mm, min {d['min']:.3f}, max {d['max']:.3f} "
+        f"(paper {p['deviation_mm_min']}-{p['deviation_mm_max']} mm, mean "
+        f"{p['deviation_mm_mean']}, {p['lines']} lines); "
+        f"inside the paper's band: {'yes' if r['in_paper_band'] else 'no'}"
+    )
+    print(f"runtime {r['runtime_s']:.1f} s")
+
+
 def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
     simsub = sim.add_subparsers(dest="experiment", required=True, parser_class=Parser)
 
@@ -171,6 +206,12 @@ def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
     p.add_argument("--amplitude", type=float, default=1.3, help="rad")
     p.add_argument("--max-velocity", type=float, default=6.5, help="rad/s")
     p.add_argument("--load", choices=["none", "dummy"], default="none")
+    p.add_argument("--json", action="store_true")
+
+    p = simsub.add_parser("endpoint", help="endpoint accuracy along linear rails (Section V-E)")
+    p.add_argument("--lines", type=int, default=28, help="rail placements, 2-100 (default 28)")
+    p.add_argument("--seed", type=int, default=0, help="model-error and placement seed (>= 0)")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the paths and their fitted lines")
     p.add_argument("--json", action="store_true")
 
 
@@ -211,6 +252,9 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
     elif args.experiment == "gravity":
         r = ex.gravity()
         printer = _print_gravity
+    elif args.experiment == "endpoint":
+        r = _run_endpoint(args)
+        printer = _print_endpoint
     else:
         r = ex.cycloid(args.joint, args.amplitude, args.max_velocity, load=args.load)
         printer = _print_cycloid
@@ -219,6 +263,19 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
     else:
         printer(r)
     return 0
+
+
+def _run_endpoint(args: argparse.Namespace) -> dict[str, Any]:
+    from controller.design import endpoint as ep
+
+    if args.plot and not args.plot.lower().endswith(".png"):
+        raise ValueError(f"plot {args.plot!r} is not a .png file name; allowed: FILE.png")
+    r = ep.endpoint(lines=args.lines, seed=args.seed, keep_points=bool(args.plot))
+    if args.plot:
+        ep.plot_endpoint(r, args.plot)
+        del r["paths"]
+        r["plot"] = args.plot
+    return r
 
 
 # ---------------------------------------------------------------- controller and doctor
@@ -463,7 +520,7 @@ def _main(args: argparse.Namespace) -> int:
 
 SIM = Command(
     "sim",
-    "experiments on the simulated LIMPACT: tracking, torque-bandwidth, gravity, cycloid",
+    "experiments on the simulated LIMPACT: tracking, torque-bandwidth, gravity, cycloid, endpoint",
     _add_sim_arguments,
     _main,
 )
