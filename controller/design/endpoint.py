@@ -189,7 +189,8 @@ def _tilted(axis: np.ndarray, tilt: np.ndarray) -> np.ndarray:
     n2 = np.cross(axis, n1)
     rot = pin.exp3(tilt[0] * n1) @ pin.exp3(tilt[1] * n2)
     out: np.ndarray = rot @ axis
-    return out / np.linalg.norm(out)
+    out /= np.linalg.norm(out)
+    return out
 
 
 class TrueKinematics:
