@@ -174,7 +174,7 @@ def _print_endpoint(r: dict[str, Any]) -> None:
         f"{p['deviation_mm_mean']}, {p['lines']} lines); "
         f"inside the paper's band: {'yes' if r['in_paper_band'] else 'no'}"
     )
-    print(f"runtime {r['runtime_s']:.1f} s")
+    print(f"runtime {r['runtime_s']:.1f} s, closed loop at {r['realtime_factor']:.1f}x real time")
 
 
 def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:

@@ -429,6 +429,7 @@ def _run_line(
     meas = np.empty((n, N_JOINTS))
     true_pts = np.empty((n, 3))
     rail_force = np.empty((n, 3))
+    t_loop = time.perf_counter()
     for i in range(n):
         p, jac = kin.wrist(q_plant)
         v = jac @ qd_plant
@@ -445,6 +446,7 @@ def _run_line(
         meas[i] = q_meas
         if sim.station.safety.latched_bits:
             raise ExperimentTrippedError(sim.station.describe_faults())
+    wall_s = time.perf_counter() - t_loop
     moving = slice(first, n - first)
     # The endpoint where the structure's compliance has put it (what the rail holds): the rigid
     # chain's endpoint plus C F; the angles see only the rigid chain.
@@ -453,6 +455,8 @@ def _run_line(
         "true_rigid_m": true_pts[moving],
         "rail_force_n": rail_force[moving],
         "s_m": (true_pts[moving] - rail.centre_m) @ d,
+        "ticks": n,
+        "wall_s": wall_s,
     }
 
 
@@ -486,6 +490,7 @@ def endpoint(
     nominal = ExoModel(upper_arm_m, forearm_m)
     rails = rail_placements(lines, rng, kin)
     rows: list[dict[str, Any]] = []
+    sim_ticks, loop_wall_s = 0, 0.0
     paths: list[dict[str, Any]] = []
     for i, rail in enumerate(rails):
         run = _run_line(
@@ -497,6 +502,8 @@ def endpoint(
             ideal_sensors=ideal_sensors,
             seed=seed * 1000 + i,
         )
+        sim_ticks += run["ticks"]
+        loop_wall_s += run["wall_s"]
         est = np.array([nominal.wrist_position(q) for q in run["q_meas_rad"]])
         fit = fit_line(est)
         # Where the endpoint truly was: the rigid chain's point plus the structure's deflection.
@@ -557,6 +564,8 @@ def endpoint(
         "ideal_sensors": ideal_sensors,
         "controller_mass_error": CONTROLLER_MASS_ERROR,
         "runtime_s": time.perf_counter() - t0,
+        # simulated time over the wall time of the closed-loop ticks (station, plant, rail)
+        "realtime_factor": sim_ticks * DT_S / max(loop_wall_s, 1e-9),
     }
     if keep_points:
         result["paths"] = paths

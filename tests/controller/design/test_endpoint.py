@@ -208,6 +208,7 @@ def test_result_reports_the_papers_measure_and_band(default_run: dict[str, Any])
     }
     lo, hi = 0.7, 4.3
     assert r["in_paper_band"] == (min(dev) >= lo and max(dev) <= hi)
+    assert r["realtime_factor"] > 0.0 and r["runtime_s"] > 0.0
 
 
 def test_endpoint_refuses_bad_arguments() -> None:
