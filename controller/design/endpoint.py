@@ -77,11 +77,12 @@ PAPER_ENDPOINT = {"deviation_mm_min": 0.7, "deviation_mm_max": 4.3, "deviation_m
 PAPER_LINES = 28
 
 # The rail (THK SRS15WN carriage on its rail) and the ball joint are stiff next to the device:
-# the spring that keeps the simulated endpoint on the rail stands for them. Its value is bounded
-# by what the 1 kHz explicit coupling to the plant keeps stable (an effective endpoint mass of
-# about 1 kg gives sqrt(k / m) * dt ~ 0.45); the offset it allows under the few N of rail force
-# is reported per line (``true_path_deviation_mm``) and is far below the result.
-RAIL_STIFFNESS_N_PER_M = 2.0e5
+# the spring that keeps the simulated endpoint on the rail stands for them (1 N/um; the real
+# carriage is stiffer, but in series with the structure's compliance the value hardly matters:
+# the endpoint's offset it allows under the rail force, reported per line as
+# ``true_path_deviation_mm``, is at most about 0.02 mm). The explicit 1 kHz coupling stays
+# stable up to at least 3e6 N/m with this damping.
+RAIL_STIFFNESS_N_PER_M = 1.0e6
 RAIL_DAMPING_N_S_PER_M = 300.0
 # The operator's hand pulling the carriage along the rail (a person's hand-arm stiffness while
 # guiding, of the order of 0.3-1 N/mm), and the movement: one cycloid out, one back.
