@@ -30,6 +30,7 @@ from server.db.models import (
     ClinicalSession,
     Fit,
     Patient,
+    SessionCount,
     SessionEvent,
     SessionStatus,
     Trial,
@@ -536,13 +537,17 @@ def list_sessions(
         conds.append(ClinicalSession.patient_id == patient_id)
     if status is not None:
         conds.append(ClinicalSession.status == status)
-    count = (
-        session.execute(
+    if not with_count:
+        count = -1
+    elif patient_id is None:  # the triggers' counts (0009): no scan of the whole table
+        q = select(func.coalesce(func.sum(SessionCount.n), 0))
+        if status is not None:
+            q = q.where(SessionCount.status == status)
+        count = session.execute(q).scalar_one()
+    else:  # one patient's sessions: a short range of an index
+        count = session.execute(
             select(func.count()).select_from(ClinicalSession).where(*conds)
         ).scalar_one()
-        if with_count
-        else -1
-    )
     if after is not None:
         conds.append(tuple_(ClinicalSession.created_at, ClinicalSession.id) < after)
     rows = session.execute(

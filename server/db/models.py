@@ -37,6 +37,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
     false,
+    text,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
@@ -240,6 +241,19 @@ class Patient(Base):
     """A pseudonymised patient: no name, a code; measurements in SI units."""
 
     __tablename__ = "patients"
+    # the search's trigram indexes, on PostgreSQL only (0008)
+    __table_args__ = tuple(
+        Index(
+            name,
+            text(expression),
+            postgresql_using="gin",
+            postgresql_ops={expression: "gin_trgm_ops"},
+        ).ddl_if(dialect="postgresql")
+        for name, expression in (
+            ("ix_patients_code_trgm", "lower(code)"),
+            ("ix_patients_diagnosis_trgm", "lower(coalesce(diagnosis, ''))"),
+        )
+    )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
     code: Mapped[str] = mapped_column(String(32), unique=True)
@@ -257,6 +271,16 @@ class Patient(Base):
     notes: Mapped[str] = mapped_column(Text, default="")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class SessionCount(Base):
+    """How many sessions have ``status``: kept exact by triggers on ``clinical_sessions``
+    (0009), so the session list's count is a read of two rows, not a scan of the table."""
+
+    __tablename__ = "session_counts"
+
+    status: Mapped[str] = mapped_column(String(8), primary_key=True)
+    n: Mapped[int] = mapped_column(BigInteger)
 
 
 class ClinicalSession(Base):
