@@ -11,14 +11,15 @@ simulated controllers, the others ``--no-controller``, which is what 2 cores all
 Each station then runs, for ``--duration-s``, what an operator does to prepare a session, in a
 loop: create a patient, open a session, store a fit, start the don checklist and confirm each
 step, one write every ``--pace-s`` seconds (default 1 s: a checklist step a second, faster than
-an operator confirms one), while each station with a controller records a trial of that length
-(an elbow PRBS; its recording's chunks go to the database as it is written). Every one of these
-writes is audited (an audit row in the one chain). Printed: the write latency p50/p99/max over
-all stations (target p99 <= 100 ms), per station p99, how long each server held the chain's head
-lock per commit (``GET /audit/lock``, since the server started: p50/p99/max), and a verify of
-the whole chain at the end. Then ``--flat-out-s`` seconds of the same writes with no pause at
-all (every station as fast as its server answers): the saturation figures, which have no
-target, printed so the head lock's queue under overload is seen.
+an operator confirms one; the stations' starts spread over one pace, after one unmeasured
+preparation per station as a warm-up), while each station with a controller records a trial of
+that length (an elbow PRBS; its recording's chunks go to the database as it is written). Every
+one of these writes is audited (an audit row in the one chain). Printed: the write latency
+p50/p99/max over all stations (target p99 <= 100 ms), per station p99, how long each server held
+the chain's head lock per commit (``GET /audit/lock``, since the server started: p50/p99/max),
+and a verify of the whole chain at the end. Then ``--flat-out-s`` seconds of the same writes
+with no pause at all (every station as fast as its server answers): the saturation figures,
+which have no target, printed so the head lock's queue under overload is seen.
 
 Before that, in this process: the head lock's hold with ``--lock-writers`` processes (10)
 writing a patient and its audit row each, with the chain row appended first in the transaction
@@ -64,12 +65,19 @@ def _pct(samples: list[float], q: float) -> float:
 
 
 def _load(
-    server: LiveServer, until: float, pace_s: float, out: list[float], errors: list[str]
+    server: LiveServer,
+    until: float,
+    pace_s: float,
+    out: list[float],
+    errors: list[str],
+    offset_s: float = 0.0,
 ) -> None:
     """What an operator does to prepare sessions, in a loop until ``until``: one audited write
-    every ``pace_s`` seconds (0: as fast as the server answers). The latency is each POST's."""
+    every ``pace_s`` seconds (0: as fast as the server answers), the first after ``offset_s``
+    (the stations' operators do not click in step). The latency is each POST's."""
     client = server.api()
-    due = time.monotonic()
+    due = time.monotonic() + offset_s
+    time.sleep(offset_s)
 
     def post(path: str, body: object) -> dict[str, object]:
         nonlocal due
@@ -146,8 +154,11 @@ def _phase(
     notes: list[str] = []
     until = time.monotonic() + seconds
     threads = [
-        threading.Thread(target=_load, args=(s, until, pace_s, samples[s.station], errors))
-        for s in servers
+        threading.Thread(
+            target=_load,
+            args=(s, until, pace_s, samples[s.station], errors, pace_s * i / len(servers)),
+        )
+        for i, s in enumerate(servers)
     ] + [
         threading.Thread(target=_recording, args=(s, prep, seconds, notes))
         for s, prep in recordings
@@ -317,6 +328,16 @@ def main(argv: list[str] | None = None) -> int:
                 t.join()
             if failed:
                 raise SystemExit("servers did not start: " + "; ".join(failed))
+            # warm-up, not measured: one preparation on every station (a server's first
+            # requests import and compile what the later ones reuse)
+            warm = [
+                threading.Thread(target=s.ready_session, args=(f"W-{s.station[-6:]}",))
+                for s in servers
+            ]
+            for t in warm:
+                t.start()
+            for t in warm:
+                t.join()
             recordings = []
             for s in servers[: args.controllers]:
                 try:
