@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.cli import main
 from controller.control.model import ExoModel
 from controller.design import endpoint as ep
 from controller.device import ENCODER_RAD_PER_PULSE, ROM_MAX_RAD, ROM_MIN_RAD
+from tests.test_cli import _run as _run_cli
 
 LINES = 2  # closed-loop lines per run in these tests (about 1.3 s each)
 
@@ -28,15 +28,6 @@ def _strict_json(text: str) -> Any:
         raise ValueError(f"{name} is not valid JSON")
 
     return json.loads(text, parse_constant=refuse)
-
-
-def _run_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    try:
-        code = main(argv)
-    except SystemExit as exc:  # argparse leaves through SystemExit
-        code = exc.code if isinstance(exc.code, int) else 1
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
 
 
 # ------------------------------------------------------------------------------ line fit
