@@ -131,7 +131,10 @@ def test_session_is_bound_to_its_station(stations: Stations) -> None:
 def test_recovery_spares_the_trial_another_station_runs(stations: Stations) -> None:
     """B runs a trial in B's session; A is killed (-9) and restarted meanwhile; A's recovery
     leaves B's trial running, and it completes (no ``trial.interrupted`` in the audit)."""
-    b, a = stations(2, controllers=1)  # B with its controller; A without one
+    # B with its controller, A without one. A's restart loads the machine while B's trial
+    # plays: B's loop keeps its safety, but a streak of late ticks (not what this tests; the
+    # overrun trip has tests of its own) is allowed to be long.
+    b, a = stations(2, controllers=1, overrun_streak=1000)
     sid_b = b.ready_session("REC-B1")
     pid = _protocol(b, "long", 40.0)
     # The dry-run of a long protocol takes minutes on a busy machine: done first (the start
