@@ -4,10 +4,10 @@ They register themselves through the entry points ``limpact.commands`` (``pyproj
 the dispatcher, :mod:`controller.cli`, imports this module to run or list one of them, so at
 import time it loads the standard library only (the control stack when a command runs).
 
-    limpact sim tracking --profile slow|fast --load none|dummy [--json]
+    limpact sim tracking --profile slow|fast --load none|dummy [--plot FILE.png] [--json]
     limpact sim torque-bandwidth --amplitude 1 --amplitude 5 ... [--bits 14] [--plot FILE.png]
-    limpact sim gravity [--json]
-    limpact sim cycloid --joint N --amplitude 1.3 --max-velocity 6.5 [--json]
+    limpact sim gravity [--plot FILE.png] [--json]
+    limpact sim cycloid --joint N --amplitude 1.3 --max-velocity 6.5 [--plot FILE.png] [--json]
     limpact sim endpoint [--lines 28] [--seed N] [--plot FILE.png] [--json]
     limpact controller [--backend sim|daq] [--station NAME] [--config FILE] [--seconds S]
                        [--pacing METHOD] [--spin-us US] [--cpu N] [--no-realtime] [--json]
@@ -183,6 +183,7 @@ def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
     p = simsub.add_parser("tracking", help="four-cycloid tracking test (Fig. 13, Table V)")
     p.add_argument("--profile", choices=["slow", "fast"], default="slow")
     p.add_argument("--load", choices=["none", "dummy"], default="none")
+    p.add_argument("--plot", metavar="FILE.png", help="reference, measured and error per joint")
     p.add_argument("--json", action="store_true")
 
     p = simsub.add_parser("torque-bandwidth", help="PRBS torque bandwidth (Table III, Fig. 12)")
@@ -199,6 +200,7 @@ def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true")
 
     p = simsub.add_parser("gravity", help="wrist-force test with and without compensation")
+    p.add_argument("--plot", metavar="FILE.png", help="the wrist force per pose, with the paper's")
     p.add_argument("--json", action="store_true")
 
     p = simsub.add_parser("cycloid", help="one joint through a fast cycloid (the abstract)")
@@ -206,6 +208,7 @@ def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
     p.add_argument("--amplitude", type=float, default=1.3, help="rad")
     p.add_argument("--max-velocity", type=float, default=6.5, help="rad/s")
     p.add_argument("--load", choices=["none", "dummy"], default="none")
+    p.add_argument("--plot", metavar="FILE.png", help="reference, measured and error")
     p.add_argument("--json", action="store_true")
 
     p = simsub.add_parser("endpoint", help="endpoint accuracy along linear rails (Section V-E)")
@@ -239,25 +242,41 @@ def _run_sim(args: argparse.Namespace) -> int:
 
 
 def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
+    from controller.design import figures
+
+    plot: str | None = getattr(args, "plot", None)
+    if plot:
+        figures.check_png_path(plot)
     if args.experiment == "tracking":
-        r = ex.tracking(args.profile, args.load)
+        r = ex.tracking(args.profile, args.load, keep_traces=bool(plot))
+        draw = figures.tracking_figure
         printer = _print_tracking
     elif args.experiment == "torque-bandwidth":
         amps = args.amplitude or [1.0, 5.0, 10.0, 15.0, 20.0]
         r, frfs = ex.torque_bandwidth(amps, nbits=args.bits, repetitions=args.repetitions)
-        if args.plot:
-            ex.plot_bandwidth(frfs, args.plot)
-            r["plot"] = args.plot
+        if plot:
+            ex.plot_bandwidth(frfs, plot)
+            r["plot"] = plot
+        draw = None
         printer = _print_bandwidth
     elif args.experiment == "gravity":
         r = ex.gravity()
+        draw = figures.gravity_figure
         printer = _print_gravity
     elif args.experiment == "endpoint":
         r = _run_endpoint(args)
+        draw = None
         printer = _print_endpoint
     else:
-        r = ex.cycloid(args.joint, args.amplitude, args.max_velocity, load=args.load)
+        r = ex.cycloid(
+            args.joint, args.amplitude, args.max_velocity, load=args.load, keep_traces=bool(plot)
+        )
+        draw = figures.cycloid_figure
         printer = _print_cycloid
+    if plot and draw is not None:
+        figures.save(draw(r), plot)
+        r.pop("traces", None)
+        r["plot"] = plot
     if args.json:
         print(json.dumps(r, indent=2))
     else:
@@ -268,8 +287,6 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
 def _run_endpoint(args: argparse.Namespace) -> dict[str, Any]:
     from controller.design import endpoint as ep
 
-    if args.plot and not args.plot.lower().endswith(".png"):
-        raise ValueError(f"plot {args.plot!r} is not a .png file name; allowed: FILE.png")
     r = ep.endpoint(lines=args.lines, seed=args.seed, keep_points=bool(args.plot))
     if args.plot:
         ep.plot_endpoint(r, args.plot)

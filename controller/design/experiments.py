@@ -35,7 +35,7 @@ from controller.device import DT_S, JOINT_NAMES, MAX_TORQUE_NM, N_JOINTS, TRACKI
 from controller.protocols.protocol import MAX_PROTOCOL_VELOCITY_RAD_S
 from controller.protocols.signals import cycloid as cycloid_signal
 from controller.protocols.signals import cycloid_period_for_velocity, prbs
-from controller.sim.runner import build_simulation
+from controller.sim.runner import RunLog, build_simulation
 
 __all__ = [
     "PAPER_TABLE_III",
@@ -145,8 +145,13 @@ def tracking(
     upper_arm_m: float = 0.30,
     forearm_m: float = 0.22,
     seed: int = 0,
+    keep_traces: bool = False,
 ) -> dict[str, Any]:
-    """The tracking experiment of Section V-B/C with the metrics of Table V."""
+    """The tracking experiment of Section V-B/C with the metrics of Table V.
+
+    ``keep_traces``: also return the run's time series under ``"traces"`` (numpy arrays, not
+    JSON: ``t_s`` (n,), ``ref_q_rad`` and ``q_rad`` (n, 4)) for the plot.
+    """
     arm = _load(load, upper_arm_m, forearm_m)
     ref_q, ref_qd, phases = tracking_reference(profile)
     sim = build_simulation(
@@ -199,7 +204,7 @@ def tracking(
         and np.all(np.isfinite(log.q_rad))
         and np.max(np.abs(err)) < 0.5
     )
-    return {
+    result: dict[str, Any] = {
         "profile": profile,
         "load": load,
         "amplitudes_deg": np.rad2deg(TRACKING_AMPLITUDES_RAD).round(1).tolist(),
@@ -209,6 +214,19 @@ def tracking(
         "stable": stable,
         "safety": sim.station.describe_faults(),
         "realtime_factor": log.realtime_factor,
+    }
+    if keep_traces:
+        result["traces"] = _traces(log, ref_q.shape[0])
+    return result
+
+
+def _traces(log: RunLog, n: int) -> dict[str, np.ndarray]:
+    """The first ``n`` samples of a run (the program's; the log has one more, after it ended)
+    for a plot: time from the first sample, reference and measured angles."""
+    return {
+        "t_s": (log.ticks[:n] - log.ticks[0]) * DT_S,
+        "ref_q_rad": np.array(log.ref_q_rad[:n]),
+        "q_rad": np.array(log.q_rad[:n]),
     }
 
 
@@ -271,32 +289,10 @@ def torque_bandwidth(
 
 
 def plot_bandwidth(frfs: dict[float, FrequencyResponse], path: str) -> None:
-    """Gain, phase and coherence per amplitude, like Fig. 12 of the paper."""
-    import matplotlib
+    """Write :func:`controller.design.figures.bandwidth_figure` of ``frfs`` to ``path``."""
+    from controller.design import figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
-    for amp, raw in frfs.items():
-        frf = raw.log_smoothed(40)
-        (line,) = axes[0].semilogx(frf.freqs_hz, frf.gain_db, label=f"{amp:g} Nm")
-        axes[1].semilogx(frf.freqs_hz, frf.phase_deg, color=line.get_color())
-        axes[2].semilogx(frf.freqs_hz, frf.coherence, color=line.get_color())
-    axes[0].axhline(-3, color="grey", lw=0.8, ls="--")
-    axes[1].axhline(-90, color="grey", lw=0.8, ls="--")
-    axes[1].set_ylim(-400, 45)
-    axes[0].set_ylabel("gain [dB]")
-    axes[1].set_ylabel("phase [deg]")
-    axes[2].set_ylabel("coherence [-]")
-    axes[2].set_xlabel("frequency [Hz]")
-    axes[0].legend(loc="lower left", fontsize=8)
-    axes[0].set_title("Locked motor: reference torque -> measured torque (PRBS)")
-    for ax in axes:
-        ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    figures.save(figures.bandwidth_figure(frfs, PAPER_TABLE_III), path)
 
 
 def gravity(*, upper_arm_m: float = 0.30, forearm_m: float = 0.22, seed: int = 0) -> dict[str, Any]:
@@ -349,8 +345,12 @@ def cycloid(
     *,
     load: str = "none",
     seed: int = 0,
+    keep_traces: bool = False,
 ) -> dict[str, Any]:
-    """One joint through a cycloid of the given amplitude and peak velocity (the abstract)."""
+    """One joint through a cycloid of the given amplitude and peak velocity (the abstract).
+
+    ``keep_traces``: also return the run's time series under ``"traces"`` (as :func:`tracking`).
+    """
     j = device.joint_index(joint)
     span = float(device.ROM_MAX_RAD[j] - device.ROM_MIN_RAD[j])
     margin = math.radians(5.0)
@@ -375,7 +375,7 @@ def cycloid(
     if sim.station.tripped:
         raise ExperimentTrippedError(sim.station.describe_faults())
     e = np.abs(ref_q[lead:, j] - log.q_rad[lead:n, j])
-    return {
+    result: dict[str, Any] = {
         "joint": j + 1,
         "joint_name": JOINT_NAMES[j],
         "amplitude_rad": float(amplitude_rad),
@@ -386,3 +386,6 @@ def cycloid(
         "peak_measured_velocity_rad_s": float(np.max(np.abs(log.qd_rad_s[:, j]))),
         "paper_max_tracking_error_pct": 7.0,
     }
+    if keep_traces:
+        result["traces"] = _traces(log, n)
+    return result
