@@ -53,6 +53,7 @@ from controller.checks import check_int_range, check_range
 from controller.control.model import CONTROLLER_MASS_ERROR, JOINT_AXES, ExoModel
 from controller.design.experiments import ExperimentTrippedError
 from controller.device import DT_S, JOINT_NAMES, N_JOINTS, ROM_MAX_RAD, ROM_MIN_RAD
+from controller.protocols.signals import cycloid_shape
 from controller.sim.runner import Simulation, build_simulation
 from controller.sim.sensors import SensorModel
 
@@ -366,12 +367,10 @@ def fit_line(points_m: np.ndarray) -> LineFit:
 
 
 def _cycloid(s0: float, s1: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rail coordinate and its rate along one cycloid from s0 to s1 over n ticks."""
-    t = np.arange(n + 1) / n
+    """Rail coordinate (m) and its rate (m/s) along one cycloid from s0 to s1 over n ticks."""
+    fraction, rate = cycloid_shape(n)
     h = s1 - s0
-    pos = s0 + h * (t - np.sin(2.0 * math.pi * t) / (2.0 * math.pi))
-    vel = h * (1.0 - np.cos(2.0 * math.pi * t)) / (n * DT_S)
-    return pos, vel
+    return s0 + h * fraction, (h / (n * DT_S)) * rate
 
 
 def _hand_profile(length_m: float) -> tuple[np.ndarray, np.ndarray, int]:

@@ -49,6 +49,7 @@ __all__ = [
     "cycloid_peak_acceleration",
     "cycloid_peak_velocity",
     "cycloid_period_for_velocity",
+    "cycloid_shape",
     "fade",
     "hold",
     "multisine",
@@ -264,14 +265,33 @@ def cycloid(
     h = _check_amplitude_rad("amplitude_rad", amplitude_rad)
     dt = _check_dt(dt_s)
     n = whole_samples("period_s", period_s, dt, min_samples=2)
-    T = n * dt
+    fraction, rate = cycloid_shape(n)
+    return h * fraction, (h / (n * dt)) * rate
+
+
+def cycloid_shape(n: int) -> tuple[FloatArray, FloatArray]:
+    """The cycloid without units, over ``n`` steps (``n + 1`` samples, both ends included).
+
+    ``fraction = u - sin(2 pi u) / (2 pi)`` for ``u = 0, 1/n, ..., 1`` goes from 0 to exactly 1;
+    ``rate = 1 - cos(2 pi u)`` is its derivative with respect to ``u`` (0 at both ends, 2 in the
+    middle). A movement of ``h`` in any unit over ``T`` seconds is ``h * fraction`` with the
+    velocity ``(h / T) * rate``: :func:`cycloid` for joint angles, the endpoint test's rail
+    for a carriage in metres.
+
+    Parameters
+    ----------
+    n : int
+        Steps, ``2 <= n <= MAX_SAMPLES``.
+    """
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 2 <= n <= MAX_SAMPLES:
+        raise ValueError(f"n {n!r} is not allowed; allowed: an integer, 2 <= n <= {MAX_SAMPLES}")
     phase = 2.0 * math.pi * np.arange(n + 1) / n
-    position = h * (phase / (2.0 * math.pi) - np.sin(phase) / (2.0 * math.pi))
-    velocity = (h / T) * (1.0 - np.cos(phase))
+    fraction = phase / (2.0 * math.pi) - np.sin(phase) / (2.0 * math.pi)
+    rate = 1.0 - np.cos(phase)
     # sin(2 pi) and 1 - cos(2 pi) are not exactly 0 in floating point: pin the end.
-    position[-1] = h
-    velocity[-1] = 0.0
-    return position, velocity
+    fraction[-1] = 1.0
+    rate[-1] = 0.0
+    return fraction, rate
 
 
 # --------------------------------------------------------------------------------------------

@@ -178,6 +178,28 @@ def test_cycloid_respects_dt_s() -> None:
     assert vel[25] == pytest.approx(4.0)
 
 
+@given(n=st.integers(2, 5000))
+@settings(max_examples=40, deadline=None)
+def test_cycloid_shape_runs_from_0_to_1_and_its_rate_integrates_to_1(n: int) -> None:
+    fraction, rate = signals.cycloid_shape(n)
+    assert fraction.shape == rate.shape == (n + 1,)
+    assert fraction[0] == 0.0 and fraction[-1] == 1.0
+    assert rate[0] == 0.0 and rate[-1] == 0.0
+    assert np.all(np.diff(fraction) >= 0)  # never moves back
+    assert np.max(rate) <= 2.0 and (n % 2 or rate[n // 2] == pytest.approx(2.0))
+    assert np.trapezoid(rate, dx=1.0 / n) == pytest.approx(1.0, rel=1e-9)
+    # it is the cycloid of amplitude 1 over n samples of 1 s
+    pos, vel = cycloid(1.0, float(n), dt_s=1.0) if n <= 3600 else (fraction, rate / n)
+    np.testing.assert_allclose(pos, fraction, atol=1e-12)
+    np.testing.assert_allclose(vel, rate / n, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 0, -3, 2.5, True, 2**25 + 1])
+def test_cycloid_shape_refuses_a_bad_step_count_naming_it(n: Any) -> None:
+    with pytest.raises(ValueError, match=r"n .* is not allowed; allowed: an integer, 2 <= n"):
+        signals.cycloid_shape(n)
+
+
 # ------------------------------------------------------------------------------------- Multisine
 
 
