@@ -23,6 +23,10 @@ __all__ = [
     "FOREARM_RANGE_M",
     "JOINT_LABELS",
     "JOINT_NAMES",
+    "LINKAGE_A_M",
+    "LINKAGE_R1_RANGE_M",
+    "LINKAGE_R2_M",
+    "LINKAGE_SPRING_N_PER_M",
     "MAX_TORQUE_NM",
     "N_JOINTS",
     "RATE_HZ",
@@ -54,6 +58,13 @@ ROM_MAX_RAD = np.deg2rad(np.array([110.0, 90.0, 60.0, 135.0]))
 # Table I: adjustable segment lengths of the exoskeleton.
 UPPER_ARM_RANGE_M = (0.261, 0.338)
 FOREARM_RANGE_M = (0.177, 0.261)
+
+# Table II (Section II-B): the weight-support linkage's zero-length spring stiffness k, its
+# dimensions a and r2, and the range of the spring position r1 (F_g = k a r1 / r2, 87-184 N).
+LINKAGE_SPRING_N_PER_M = 5.47e3
+LINKAGE_A_M = 0.085
+LINKAGE_R2_M = 0.400
+LINKAGE_R1_RANGE_M = (0.075, 0.158)
 
 # Table I / Section II-E: 8 MPa gives 50 Nm; the controlled maximum is 36 Nm.
 MAX_TORQUE_NM = 36.0

@@ -6,7 +6,9 @@ body mass and segment lengths, :func:`controller.anthropometry.patient_arm`) at 
 segment lengths, under the patient's safety limits. The report gives, per joint, the predicted
 peak torque, velocity and power and how much of the patient's range of motion is used, and
 whether and where the safety layer would trip (time, block, fault), so that an operator sees it
-before the patient does.
+before the patient does. With the fit's spring position r1 the plant carries the weight-support
+linkage of Section II-B (:mod:`controller.sim.support`); the report gives its force and the
+vertical load left on the patient's shoulder.
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ class DryRunReport:
     trip: dict[str, Any] | None = None
     peak_power_limit_w: float = 0.0
     warnings: list[str] = field(default_factory=list)
+    support_force_n: float = 0.0  # the linkage's F_g (0: no linkage)
+    shoulder_load_n: float = 0.0  # static vertical force on the patient's shoulder
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -63,6 +67,8 @@ class DryRunReport:
             "trip": self.trip,
             "power_limit_w": self.peak_power_limit_w,
             "warnings": list(self.warnings),
+            "support_force_n": self.support_force_n,
+            "shoulder_load_n": self.shoulder_load_n,
             "joints": [j.__dict__.copy() for j in self.joints],
         }
 
@@ -76,11 +82,13 @@ def dry_run(
     limits: SafetyLimits | None = None,
     start_pose_rad: np.ndarray | None = None,
     seed: int = 0,
+    support_r1_m: float | None = None,
 ) -> DryRunReport:
     """Play ``program`` in the offline simulator and report what would happen.
 
     ``start_pose_rad``: where the arm is when the program starts (default: the program's first
     reference angle, which for a position program is the pose it starts from).
+    ``support_r1_m``: the fit's spring position of the weight-support linkage, m (None: none).
     """
     lim = limits or SafetyLimits()
     q0 = np.asarray(
@@ -88,8 +96,15 @@ def dry_run(
     )
     t0 = time.perf_counter()
     sim = build_simulation(
-        upper_arm_m=upper_arm_m, forearm_m=forearm_m, load=load, q0_rad=q0, limits=lim, seed=seed
+        upper_arm_m=upper_arm_m,
+        forearm_m=forearm_m,
+        load=load,
+        q0_rad=q0,
+        limits=lim,
+        seed=seed,
+        support_r1_m=support_r1_m,
     )
+    support = sim.backend.support
     log = sim.run_program(
         program.ref_angle_rad, program.ref_velocity_rad_s, program.ref_torque_nm, mode=program.mode
     )
@@ -149,4 +164,6 @@ def dry_run(
         trip=trip,
         peak_power_limit_w=float(lim.power_limit_w),
         warnings=warnings,
+        support_force_n=0.0 if support is None else support.force_n,
+        shoulder_load_n=sim.backend.shoulder_load_n,
     )

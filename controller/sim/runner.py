@@ -41,6 +41,7 @@ from controller.device import DT_S, N_JOINTS
 from controller.sim.design import sim_design
 from controller.sim.hydraulics import HydraulicParams
 from controller.sim.simulator import SimBackend
+from controller.sim.support import SupportLinkage
 
 __all__ = ["CommandRefusedError", "RunLog", "Simulation", "build_simulation"]
 
@@ -221,16 +222,24 @@ def build_simulation(
     limits: SafetyLimits | None = None,
     power_on: bool = True,
     seed: int = 0,
+    support_r1_m: float | None = None,
 ) -> Simulation:
     """A ready simulation: plant with ``load`` attached at ``q0_rad``, station powered on.
 
     ``limits`` default to the device's own (:func:`~controller.control.station.device_limits`),
     which
     is what the paper's experiments ran at; a protocol dry-run passes the patient's.
+
+    ``support_r1_m``: the weight-support linkage's spring position (Section II-B, 0.075-0.158 m,
+    :mod:`controller.sim.support`), None for no linkage (the paper's table experiments). The
+    controller is not told it and need not be: the lab enters r1 with the fit, but the linkage
+    carries the base and puts no torque on the joints, so the gravity model (``load``, the arm
+    the lab entered) has nothing to take off for it.
     """
     plant_model = ExoModel(upper_arm_m, forearm_m, load=load)
     ctl_model = ExoModel(upper_arm_m, forearm_m, load=load, mass_scale=controller_mass_scale)
-    backend = SimBackend(plant_model, params, q0_rad=q0_rad, seed=seed)
+    support = None if support_r1_m is None else SupportLinkage(support_r1_m)
+    backend = SimBackend(plant_model, params, q0_rad=q0_rad, seed=seed, support=support)
     if design is None:
         if params is not None:
             raise ValueError(

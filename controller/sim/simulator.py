@@ -9,7 +9,10 @@ one tick:
 * the links follow ``M(q) qdd + C(q, qd) qd + G(q) = tau_spring + tau_ext + tau_stop`` (ABA from
   pinocchio) with a little joint damping, integrated semi-implicitly at the tick;
 * the mechanical end stops are stiff spring-dampers just outside the device ROM;
-* joints can be locked (the test bench of Fig. 11, the wrist-force test of Section V-D).
+* joints can be locked (the test bench of Fig. 11, the wrist-force test of Section V-D);
+* the weight-support linkage of Section II-B (:mod:`controller.sim.support`), if set, carries the
+  base: it puts no torque on the joints (derived there) and changes the load on the patient's
+  shoulder (:attr:`SimBackend.shoulder_load_n`).
 
 The safe state of the hardware (power enable off) is simulated as the valve amplifiers losing
 power: the spools spring back to centre whatever the command, the closed-centre valves trap the
@@ -27,6 +30,7 @@ from controller.control.model import ExoModel
 from controller.device import DT_S, N_JOINTS, ROM_MAX_RAD, ROM_MIN_RAD
 from controller.sim.hydraulics import HydraulicMotors, HydraulicParams
 from controller.sim.sensors import SensorModel
+from controller.sim.support import SupportLinkage, shoulder_load_n
 
 __all__ = ["SimBackend"]
 
@@ -120,6 +124,15 @@ class SimBackend:
         Initial joint angles; the arm starts at rest with relaxed springs.
     seed : int
         Seed of the sensor noise.
+    support : SupportLinkage or None
+        The weight-support linkage carrying the base (None: none, as in the paper's table
+        experiments with the dummy arm).
+
+    Raises
+    ------
+    ValueError
+        If ``support`` would carry a body that moves with the joints (its torque would have to
+        enter the dynamics; :class:`ExoModel`'s base does not move).
     """
 
     def __init__(
@@ -130,8 +143,15 @@ class SimBackend:
         q0_rad: np.ndarray | None = None,
         seed: int = 0,
         dt_s: float = DT_S,
+        support: SupportLinkage | None = None,
     ) -> None:
+        if support is not None and not support.acts_on_fixed_base(model):
+            raise ValueError(
+                "support linkage on a moving body is not simulated; allowed: a model whose "
+                "base is fixed (ExoModel)"
+            )
         self.model = model
+        self.support = support
         self.motors = HydraulicMotors(params, dt_s)
         self.sensors = SensorModel(np.random.default_rng(seed))
         self.dt_s = dt_s
@@ -173,6 +193,12 @@ class SimBackend:
         self.motors.load_pressure_pa[:] = g / self.motors.p.displacement_m3_per_rad
         self.tau_spring_nm[:] = g
 
+    @property
+    def shoulder_load_n(self) -> float:
+        """Static vertical force on the patient's shoulder: the weight of the exoskeleton and
+        the arm less the linkage's F_g, N (:func:`controller.sim.support.shoulder_load_n`)."""
+        return shoulder_load_n(self.model, self.support)
+
     def lock(self, joints: np.ndarray | list[bool] | bool = True) -> None:
         """Lock joints at their current angle (a fixture holds them)."""
         self.locked[:] = joints
@@ -204,7 +230,8 @@ class SimBackend:
         # explicitly; the end-stop damping and the Coulomb friction are applied implicitly at
         # the velocity level with each joint's own inertia (the diagonal of M(q)), which is
         # stable for any inertia and makes a joint truly stick while the friction can hold it
-        # (the static errors of Table V's experiments).
+        # (the static errors of Table V's experiments). The support linkage adds nothing here:
+        # it carries the fixed base, J_base^T F_g = 0 (checked in __init__).
         tau = self._tau
         stop_damped = self._stop_damped_arr
         _link_torques(q, qd, self.tau_ext_nm, tau_s, self._link_coef, tau, stop_damped)

@@ -46,6 +46,10 @@ from controller.device import (
     ELBOW_AXIS_OFFSET_M,
     FOREARM_RANGE_M,
     JOINT_NAMES,
+    LINKAGE_A_M,
+    LINKAGE_R1_RANGE_M,
+    LINKAGE_R2_M,
+    LINKAGE_SPRING_N_PER_M,
     N_JOINTS,
     ROM_MAX_RAD,
     ROM_MIN_RAD,
@@ -72,11 +76,9 @@ __all__ = [
 GRAVITY_M_S2 = 9.81
 #: Section II-C: the exoskeleton's mass, carried by the support linkage.
 EXOSKELETON_MASS_KG = 8.0
-#: Table II: spring stiffness k, dimensions a and r2, and the range of r1.
-LINKAGE_SPRING_N_PER_M = 5.47e3
-LINKAGE_A_M = 0.085
-LINKAGE_R2_M = 0.400
-LINKAGE_R1_RANGE_M = (0.075, 0.158)
+#: Table II: spring stiffness k, dimensions a and r2, and the range of r1 are
+#: ``controller.device.LINKAGE_*`` (the simulator's linkage, ``controller.sim.support``, uses
+#: them too); re-exported here.
 #: Half a brace step: how far beyond the smallest/largest brace a circumference may be.
 BRACE_TOLERANCE_M = 0.010
 #: Margin taken off each end of the patient's range of motion (5 deg).

@@ -2,7 +2,8 @@
 
 :func:`dry_run_for` plays a stored protocol version in the offline simulator with the patient's
 arm (Winter's table from body mass and the fitted segment lengths), at the fitted lengths and
-under the session's limits (:mod:`controller.protocols.dryrun`). The outcome is kept in a
+under the session's limits (:mod:`controller.protocols.dryrun`), with the weight-support linkage
+set to the fit's spring position r1 (``spring_r1_m``, Section II-B). The outcome is kept in a
 :class:`DryRunCache` keyed by (protocol version, fit): a trial of that protocol in a session
 with that fit starts only if its dry-run completes without a predicted trip, and a dry-run the
 operator already asked for is not run again.
@@ -32,13 +33,21 @@ from controller.control.safety import SafetyLimits
 from controller.protocols.dryrun import DryRunReport, dry_run
 from controller.protocols.protocol import Protocol as ControllerProtocol
 from controller.protocols.protocol import compile_protocol
+from controller.sim.support import SupportLinkage
 from server.core.errors import ConflictError, UnavailableError
 from server.crud.protocols import ProtocolInvalidError
 from server.db.models import Fit, Patient, Protocol
 from server.domain.protocols import check, session_arm, session_limits
 from server.schemas.protocol import DryRunJoint, DryRunPublic, ProtocolBody
 
-__all__ = ["DryRunCache", "DryRunner", "dry_run_for", "report_public", "trip_text"]
+__all__ = [
+    "DryRunCache",
+    "DryRunner",
+    "dry_run_for",
+    "report_public",
+    "support_r1_m",
+    "trip_text",
+]
 
 
 class DryRunCache:
@@ -68,6 +77,7 @@ def _job(
     forearm_m: float,
     load: ArmLoad,
     seed: int,
+    support_r1_m: float | None = None,
 ) -> DryRunReport:
     """In the worker: compile and play the protocol."""
     program = compile_protocol(protocol, limits)
@@ -78,6 +88,7 @@ def _job(
         load=load,
         limits=limits,
         seed=seed,
+        support_r1_m=support_r1_m,
     )
 
 
@@ -135,11 +146,12 @@ class DryRunner:
         forearm_m: float,
         load: ArmLoad,
         seed: int,
+        support_r1_m: float | None = None,
     ) -> DryRunReport:
         """Dry-run in the worker; a dead worker is replaced and the request refused (503)."""
         try:
             fut = self._executor().submit(
-                _job, protocol, limits, upper_arm_m, forearm_m, load, seed
+                _job, protocol, limits, upper_arm_m, forearm_m, load, seed, support_r1_m
             )
             return fut.result(timeout=self._timeout_s)
         except BrokenProcessPool:
@@ -167,7 +179,8 @@ def dry_run_for(
     seed: int = 0,
     runner: DryRunner | None = None,
 ) -> DryRunReport:
-    """Dry-run ``protocol`` with the patient's arm, the fit's lengths and the session's limits.
+    """Dry-run ``protocol`` with the patient's arm, the fit's lengths and support linkage (its
+    ``spring_r1_m``; a fit stored without one gets none) and the session's limits.
 
     ``runner``: the worker to simulate in (the server's); None runs it in this process.
 
@@ -191,9 +204,29 @@ def dry_run_for(
         arm = session_arm(inputs, fit.result)
     except (KeyError, TypeError, ValueError) as exc:
         raise ConflictError(f"the session's fit cannot give an arm model: {exc}") from exc
+    r1 = support_r1_m(fit.result)
     if runner is None:  # in this process (tools, tests of the function itself)
-        return _job(c.protocol, limits, arm.upper_arm_m, arm.forearm_m, arm.load, seed)
-    return runner.run(c.protocol, limits, arm.upper_arm_m, arm.forearm_m, arm.load, seed)
+        return _job(c.protocol, limits, arm.upper_arm_m, arm.forearm_m, arm.load, seed, r1)
+    return runner.run(c.protocol, limits, arm.upper_arm_m, arm.forearm_m, arm.load, seed, r1)
+
+
+def support_r1_m(fit_result: dict[str, Any] | None) -> float | None:
+    """The fit's spring position of the support linkage, m (None: the fit has none).
+
+    Raises
+    ------
+    ConflictError
+        The stored value is not a number in the linkage's range (0.075-0.158 m).
+    """
+    raw = (fit_result or {}).get("spring_r1_m")
+    if raw is None:
+        return None
+    try:
+        if isinstance(raw, bool):
+            raise ValueError(f"support_r1_m {raw!r} is not a number")
+        return SupportLinkage(float(raw)).r1_m
+    except (TypeError, ValueError) as exc:
+        raise ConflictError(f"the session's fit has spring_r1_m {raw!r}: {exc}") from exc
 
 
 def trip_text(report: DryRunReport) -> str:
