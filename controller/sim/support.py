@@ -37,7 +37,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike
 
 from controller.checks import check_range
-from controller.control.model import GRAVITY_M_S2, ExoModel
+from controller.control.model import FRAME_NAMES, GRAVITY_M_S2, ExoModel
 from controller.device import (
     LINKAGE_A_M,
     LINKAGE_R1_RANGE_M,
@@ -98,20 +98,26 @@ class SupportLinkage:
         """F_g = k a r1 / r2, N (upward, constant over the linkage's travel)."""
         return linkage_force_n(self.r1_m)
 
-    def joint_torques_nm(self, model: ExoModel, q_rad: ArrayLike) -> np.ndarray:
-        """The linkage's torque on the joints at ``q_rad``: ``J_base(q)^T (0, 0, F_g)``, N m.
+    def joint_torques_nm(
+        self, model: ExoModel, q_rad: ArrayLike, frame: str = SUPPORT_FRAME
+    ) -> np.ndarray:
+        """The linkage's torque on the joints at ``q_rad``: ``J_frame(q)^T (0, 0, F_g)``, N m.
 
-        Zero for :class:`ExoModel`, whose base does not move with q (see the module doc); this
-        is the computation, not an assumption of it, so a model whose base moved would get its
-        torque here. Uses a data of its own (the model's cached one is the tick's).
+        ``frame``: where F_g is applied, the base (Fig. 1) unless asked otherwise; another
+        frame of :data:`controller.control.model.FRAME_NAMES` gives what F_g would do there
+        (a what-if, not the device). Zero at the base of :class:`ExoModel`, which does not move
+        with q (see the module doc): this is the computation, not an assumption of it. Uses a
+        data of its own (the model's cached one is the tick's).
         """
+        if frame not in FRAME_NAMES:
+            raise ValueError(f"frame {frame!r} is unknown; allowed: {', '.join(FRAME_NAMES)}")
         q = np.asarray(q_rad, dtype=float)
         if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
             raise ValueError(f"q_rad {q!r} is not allowed; allowed: {N_JOINTS} finite angles")
         data = model.model.createData()
-        frame = model.model.getFrameId(SUPPORT_FRAME)
+        frame_id = model.model.getFrameId(frame)
         jac = pin.computeFrameJacobian(
-            model.model, data, q, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+            model.model, data, q, frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         )
         force = np.array([0.0, 0.0, self.force_n])
         return np.asarray(jac[:3].T @ force, dtype=float)
