@@ -166,4 +166,3 @@ def test_target_a_10_nm_shoulder_protocol_passes_the_gate_with_the_fits_linkage(
     peak, limit = report.joints[j].peak_torque_nm, report.joints[j].torque_limit_nm
     assert report.trip is None, f"trip {report.trip}, peak {peak:.2f} N m, limit {limit:.1f}"
     assert peak < limit, f"peak {peak:.2f} N m, limit {limit:.1f} N m"
-
