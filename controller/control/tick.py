@@ -168,13 +168,15 @@ class Controller:
         self._pin_data = model.data
 
     def set_mode(self, mode: Mode) -> None:
-        """Change mode; HOLD holds the last measured angle, the torque loop restarts from OFF."""
+        """Change mode; HOLD holds the last measured angle, the torque loop restarts from OFF
+        at rest on the last measured torque (no jolt at power-on)."""
         mode = Mode(mode)
         if mode == Mode.HOLD:
             self.ref_q_rad[:] = self.state.q_rad
             self.ref_qd_rad_s[:] = 0.0
         if self.mode == Mode.OFF and mode != Mode.OFF:
-            self.loop.reset()
+            # bumpless: the loop starts at rest on the torque the springs hold now
+            self.loop.reset(self.state.tau_meas_nm)
         self.mode = mode
 
     def set_reference(

@@ -251,15 +251,38 @@ class TorqueLoop:
         self._nc = nc
         self._nj = n_joints
         self._limit = design.valve_limit_v
+        self._filter_rows = slice(i_f, idl)
+        # The filter's state at rest under a constant input of 1 N m, (I - Af)^-1 Bf: with it a
+        # start finds the disturbance estimate already at the torque the spring holds.
+        try:
+            self._filter_rest = np.linalg.solve(np.eye(nf) - Af, Bf) if nf else np.zeros(0)
+        except np.linalg.LinAlgError:  # a filter with an integrator has no rest state
+            self._filter_rest = np.zeros(nf)
         self.reset()
 
-    def reset(self) -> None:
-        """Clear every state (controller, estimate, delay line, filter)."""
+    def reset(self, tau_meas_nm: np.ndarray | None = None) -> None:
+        """Clear every state (controller, estimate, delay line, filter).
+
+        ``tau_meas_nm``: the torque the springs hold now (N m per joint). A loop that starts at
+        rest from zero sees that torque as a disturbance its filter takes about 10 ms to learn,
+        and meanwhile drives the valves to "correct" it: a jolt of half the held torque on a
+        patient's arm at every power-on. Given the torque, the filter starts at rest on it
+        (the estimated disturbance equals it, the plant estimate and the delay line are zero),
+        so a reference equal to the held torque leaves the output still.
+        """
         self._xa = np.zeros((self._n + 2, self._nj))
         self._z = np.zeros((self._n + 3, self._nj))
         self._bu_u = np.zeros((self._n, self._nj))
         self.u = np.zeros(self._nj)
         self.tau0_hat = np.zeros(self._nj)
+        if tau_meas_nm is not None:
+            tau = np.asarray(tau_meas_nm, dtype=float)
+            if tau.shape != (self._nj,) or not np.all(np.isfinite(tau)):
+                raise ValueError(
+                    f"tau_meas_nm {tau_meas_nm!r} is not allowed; allowed: {self._nj} finite "
+                    "torques in N m"
+                )
+            self._xa[self._filter_rows] = np.outer(self._filter_rest, tau)
 
     @property
     def x(self) -> np.ndarray:

@@ -306,3 +306,49 @@ def test_design_margins_are_finite_for_the_default_design() -> None:
     assert f[i] == pytest.approx(m["crossover_hz"], rel=0.01)
     pm = 180.0 + math.degrees(float(np.unwrap(np.angle(loop))[i]))
     assert pm == pytest.approx(m["phase_margin_deg"], abs=0.5)
+
+
+# ------------------------------------------------------------------------ bumpless start
+
+
+def _valve_commands_holding(loop: TorqueLoop, held_nm: np.ndarray, ticks: int) -> np.ndarray:
+    """Valve commands while the reference equals the torque the springs hold (N m)."""
+    return np.array([loop.update(held_nm, held_nm).copy() for _ in range(ticks)])
+
+
+def test_a_start_on_the_held_torque_leaves_the_valves_still() -> None:
+    design = default_design()
+    held = np.array([11.2, 12.2, 0.5, -3.0])
+    cold = TorqueLoop(design)  # a reset without the torque: the loop takes it for a disturbance
+    cold_u = _valve_commands_holding(cold, held, 50)
+    warm = TorqueLoop(design)
+    warm.reset(held)
+    warm_u = _valve_commands_holding(warm, held, 50)
+    # from rest on the held torque the commands stay at (floating-point) zero; from zero they
+    # open the valves for about 10 ms, which is the jolt a patient feels at power-on
+    assert np.max(np.abs(warm_u)) < 1e-9 * np.max(np.abs(cold_u)) + 1e-12
+    assert np.max(np.abs(cold_u)) > 0.1  # V: the test can fail
+    # the disturbance estimate starts at the held torque: the first error is zero
+    assert np.allclose(warm.tau0_hat, 0.0)
+
+
+def test_a_warm_start_still_follows_a_reference_step_like_a_cold_one_from_zero() -> None:
+    design = default_design()
+    held = np.full(N_JOINTS, 8.0)
+    warm = TorqueLoop(design)
+    warm.reset(held)
+    cold = TorqueLoop(design)
+    step = np.full(N_JOINTS, 2.0)
+    # the same step on top of a held torque (warm) and from zero (cold): the same commands
+    warm_u = np.array([warm.update(held + step, held).copy() for _ in range(30)])
+    cold_u = np.array([cold.update(step, np.zeros(N_JOINTS)).copy() for _ in range(30)])
+    np.testing.assert_allclose(warm_u, cold_u, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "bad", [np.zeros(3), np.array([1.0, np.nan, 0.0, 0.0]), np.array([np.inf, 0, 0, 0])]
+)
+def test_a_bad_held_torque_is_refused_naming_it(bad: np.ndarray) -> None:
+    loop = TorqueLoop(default_design())
+    with pytest.raises(ValueError, match=r"tau_meas_nm .* is not allowed; allowed: 4 finite"):
+        loop.reset(bad)

@@ -200,3 +200,31 @@ def test_the_offline_runner_is_deterministic_for_a_seed() -> None:
     for key in first:
         np.testing.assert_array_equal(first[key], second[key])
         assert not np.array_equal(first[key], other[key])
+
+
+def _power_on_swing_nm(*, cold: bool) -> float:
+    """Largest change of the measured shoulder torques over the first 0.1 s after POWER_ON,
+    with a patient's arm hanging on the springs (N m). ``cold`` restarts the torque loop from
+    zero as it did before the bumpless start."""
+    from controller.commands import CommandKind
+    from controller.control.model import rescue_dummy_arm
+
+    q0 = np.array([0.35, 0.35, 0.0, 1.4])
+    sim = build_simulation(load=rescue_dummy_arm(0.30, 0.22), q0_rad=q0, seed=3, power_on=False)
+    before = sim.run(50).tau_meas_nm[-20:, :2].mean(axis=0)
+    assert np.all(np.abs(before) > 5.0)  # the springs carry the arm before the power-on
+    sim.command_or_raise(CommandKind.POWER_ON)
+    if cold:
+        sim.controller.loop.reset()
+    after = sim.run(100).tau_meas_nm[:, :2]
+    assert not sim.station.tripped, sim.station.describe_faults()
+    return float(np.max(np.abs(after - before)))
+
+
+def test_power_on_with_the_arm_hanging_gives_no_jolt() -> None:
+    warm = _power_on_swing_nm(cold=False)
+    cold = _power_on_swing_nm(cold=True)
+    # the loop starts at rest on the held torque: only sensor noise and the model's small
+    # gravity error move it; started from zero it swung by several N m within 10 ms
+    assert warm < 0.5, f"power-on swing {warm:.2f} N m (a cold start: {cold:.2f} N m)"
+    assert cold > 3.0 * max(warm, 0.3), f"cold start {cold:.2f} N m, warm {warm:.2f} N m"
