@@ -44,6 +44,7 @@ __all__ = [
     "DryRunCache",
     "DryRunner",
     "dry_run_for",
+    "fit_body_mass_kg",
     "report_public",
     "support_r1_m",
     "trip_text",
@@ -193,15 +194,12 @@ def dry_run_for(
     ConflictError
         The fit cannot give an arm model.
     """
-    inputs: dict[str, Any] = dict(fit.inputs)
-    if inputs.get("body_mass_kg") is None and patient is not None:
-        inputs["body_mass_kg"] = patient.body_mass_kg
     limits = session_limits(fit.result)
     c = check(ProtocolBody.model_validate(protocol.body), limits)
     if not c.valid or c.protocol is None:
         raise ProtocolInvalidError(c.problems, prefix=("protocol", "body"))
     try:
-        arm = session_arm(inputs, fit.result)
+        arm = session_arm({"body_mass_kg": fit_body_mass_kg(fit, patient)}, fit.result)
     except (KeyError, TypeError, ValueError) as exc:
         raise ConflictError(f"the session's fit cannot give an arm model: {exc}") from exc
     r1 = support_r1_m(fit.result)
@@ -227,6 +225,19 @@ def support_r1_m(fit_result: dict[str, Any] | None) -> float | None:
         return SupportLinkage(float(raw)).r1_m
     except (TypeError, ValueError) as exc:
         raise ConflictError(f"the session's fit has spring_r1_m {raw!r}: {exc}") from exc
+
+
+def fit_body_mass_kg(fit: Fit, patient: Patient | None) -> float | None:
+    """The body mass the fit was computed with, kg: the one the clinician typed into the fit,
+    else the patient's at the time (both resolved into the fit's SI inputs when it was
+    recorded), else the patient's now (a fit stored without SI inputs)."""
+    stored: dict[str, Any] = fit.inputs if isinstance(fit.inputs, dict) else {}
+    places = [stored.get("si"), stored.get("request"), stored]
+    for place in places:
+        mass = place.get("body_mass_kg") if isinstance(place, dict) else None
+        if mass is not None:
+            return float(mass)
+    return None if patient is None else float(patient.body_mass_kg)
 
 
 def trip_text(report: DryRunReport) -> str:

@@ -22,7 +22,7 @@ from server.core.errors import ConflictError
 from server.db.models import Fit, Patient, Protocol
 from server.domain.fit import GRAVITY_M_S2, FitInputs, compute_fit
 from server.domain.protocols import session_arm
-from server.trials.dryruns import dry_run_for, support_r1_m
+from server.trials.dryruns import dry_run_for, fit_body_mass_kg, support_r1_m
 from tests.server.conftest import FIT
 
 BODY_MASS_KG = 75.0
@@ -166,3 +166,24 @@ def test_target_a_10_nm_shoulder_protocol_passes_the_gate_with_the_fits_linkage(
     peak, limit = report.joints[j].peak_torque_nm, report.joints[j].torque_limit_nm
     assert report.trip is None, f"trip {report.trip}, peak {peak:.2f} N m, limit {limit:.1f}"
     assert peak < limit, f"peak {peak:.2f} N m, limit {limit:.1f} N m"
+
+
+def test_a_dry_run_uses_the_body_mass_the_fit_was_computed_with() -> None:
+    """The clinician may type a body mass into the fit that differs from the patient's record:
+    the dry-run's arm is the fit's (it was read from the wrong place of the stored inputs and
+    the patient's record was used instead)."""
+    fit, _ = _fit()
+    lighter = Patient(code="P-50", birth_year=1960, body_mass_kg=50.0)
+    assert fit_body_mass_kg(fit, lighter) == BODY_MASS_KG  # the fit's SI inputs win
+    elbow = copy.deepcopy(PRBS_10NM)
+    elbow["blocks"][0]["amplitude_nm"] = 3.0
+    report = dry_run_for(_protocol(elbow, "q4"), fit, lighter)
+    with_fit_mass = GRAVITY_M_S2 * (8.0 + fit.result["arm_mass_kg"]) - report.support_force_n
+    assert report.shoulder_load_n == pytest.approx(with_fit_mass, rel=1e-9)
+    # a fit stored without SI inputs: the request's mass, else the patient's record
+    bare = Fit(inputs={"request": {"body_mass_kg": 80.0}}, result=fit.result)
+    assert fit_body_mass_kg(bare, lighter) == 80.0
+    assert fit_body_mass_kg(Fit(inputs={"request": {}}, result=fit.result), lighter) == 50.0
+    assert fit_body_mass_kg(Fit(inputs={}, result=fit.result), None) is None
+    with pytest.raises(ConflictError, match="arm model"):
+        dry_run_for(_protocol(elbow, "q4"), Fit(inputs={}, result=fit.result), None)
