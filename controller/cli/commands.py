@@ -281,6 +281,12 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
         print(json.dumps(r, indent=2))
     else:
         printer(r)
+        if "predicted" in r and args.experiment != "endpoint":
+            print(
+                "predicted: yes, nothing was calibrated on this experiment"
+                if r["predicted"]
+                else f"predicted: no, calibrated on it: {r['calibrated_on']}"
+            )
     return 0
 
 

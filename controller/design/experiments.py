@@ -38,6 +38,7 @@ from controller.protocols.signals import cycloid_period_for_velocity, prbs
 from controller.sim.runner import RunLog, build_simulation
 
 __all__ = [
+    "CALIBRATED_ON",
     "PAPER_TABLE_III",
     "PAPER_TABLE_V",
     "TRACKING_AMPLITUDES_RAD",
@@ -46,6 +47,7 @@ __all__ = [
     "ExperimentTrippedError",
     "cycloid",
     "gravity",
+    "provenance",
     "torque_bandwidth",
     "tracking",
 ]
@@ -86,6 +88,23 @@ TRACKING_START_RAD = np.deg2rad(np.array([20.0, 20.0, -35.0, 80.0]))
 TRACKING_AMPLITUDES_RAD = np.deg2rad(np.array([50.0, 25.0, 70.0, 20.0]))
 TRACKING_HOLD_S = 2.0
 SETTLING_BAND_RAD = 0.002
+
+
+#: Which experiments the simulator's free parameters were chosen on (docs/plant.md): there the
+#: result is not a prediction (``"predicted": false``), elsewhere it is.
+CALIBRATED_ON: dict[str, str] = {
+    "tracking": "the link friction was chosen to give Table V's static errors",
+    "torque-bandwidth": "the motor friction and the valve's flow and full stroke were chosen "
+    "on Table III",
+    "gravity": "the controller's mass error (+10 % proximal, -10 % forearm) was chosen to give "
+    "the paper's mean with compensation",
+}
+
+
+def provenance(experiment: str) -> dict[str, Any]:
+    """``{"predicted": bool, "calibrated_on": str | None}`` for an experiment's result."""
+    how = CALIBRATED_ON.get(experiment)
+    return {"predicted": how is None, "calibrated_on": how}
 
 
 class ExperimentTrippedError(RuntimeError):
@@ -214,6 +233,7 @@ def tracking(
         "stable": stable,
         "safety": sim.station.describe_faults(),
         "realtime_factor": log.realtime_factor,
+        **provenance("tracking"),
     }
     if keep_traces:
         result["traces"] = _traces(log, ref_q.shape[0])
@@ -284,6 +304,7 @@ def torque_bandwidth(
             "note": "gain_margin_db null means infinite (the loop phase never reaches -180 deg)",
         },
         "prbs": {"bits": nbits, "repetitions": repetitions, "band_hz": [1.0 / (n * DT_S), 500.0]},
+        **provenance("torque-bandwidth"),
     }
     return result, frfs
 
@@ -335,6 +356,7 @@ def gravity(*, upper_arm_m: float = 0.30, forearm_m: float = 0.22, seed: int = 0
     }
     out["controller_mass_error"] = CONTROLLER_MASS_ERROR
     out["poses_deg"] = np.rad2deg(GRAVITY_TEST_POSES_RAD).round(1).tolist()
+    out.update(provenance("gravity"))
     return out
 
 
@@ -385,6 +407,7 @@ def cycloid(
         "max_tracking_error_pct": 100.0 * float(e.max()) / abs(amplitude_rad),
         "peak_measured_velocity_rad_s": float(np.max(np.abs(log.qd_rad_s[:, j]))),
         "paper_max_tracking_error_pct": 7.0,
+        **provenance("cycloid"),
     }
     if keep_traces:
         result["traces"] = _traces(log, n)

@@ -204,3 +204,25 @@ def test_cycloid_peak_velocity_follows_the_request() -> None:
     # a slower request gives a slower measured peak: the figure above is not a constant
     slow = ex.cycloid(4, 1.3, 3.0)
     assert slow["peak_measured_velocity_rad_s"] == pytest.approx(3.0, rel=0.1)
+
+
+# ---------------------------------------------------------------------------- provenance
+
+
+@pytest.mark.slow
+def test_every_result_says_whether_it_was_calibrated_on_or_predicted(
+    bandwidth: dict[str, Any], gravity: dict[str, Any], cycloid: dict[str, Any]
+) -> None:
+    results = {
+        "tracking": _tracking("slow", "none"),
+        "torque-bandwidth": bandwidth,
+        "gravity": gravity,
+        "cycloid": cycloid,
+    }
+    for name, r in results.items():
+        r = _strict_json(r)
+        assert isinstance(r["predicted"], bool), name
+        # calibrated on it exactly where docs/plant.md says a parameter was chosen on it
+        assert r["predicted"] is (name not in ex.CALIBRATED_ON), name
+        assert (r["calibrated_on"] is None) is r["predicted"], name
+    assert not results["tracking"]["predicted"] and results["cycloid"]["predicted"]

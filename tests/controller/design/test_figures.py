@@ -205,3 +205,16 @@ def test_cli_bad_plot_name_is_refused_before_the_run(
     for text in must_name:
         assert text in lines[0], f"{text!r} missing from {lines[0]!r}"
     assert out == ""
+
+
+def test_the_text_output_says_whether_the_figure_is_a_prediction(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    code, out, err = _run_cli(
+        ["sim", "cycloid", "--joint", "4", "--amplitude", "0.5", "--max-velocity", "2"], capsys
+    )
+    assert code == 0, err
+    assert out.splitlines()[-1] == "predicted: yes, nothing was calibrated on this experiment"
+    code, out, err = _run_cli(["sim", "gravity"], capsys)
+    assert code == 0, err
+    assert out.splitlines()[-1] == f"predicted: no, calibrated on it: {ex.CALIBRATED_ON['gravity']}"
