@@ -289,7 +289,8 @@ def close_session(
     if don is not None and not doffed and not reason:
         raise InvalidError(
             ("body", "reason"),
-            "the patient was strapped in and the doff checklist is not complete; give a reason",
+            "no reason given: the patient was strapped in and the doff checklist is not "
+            "complete; allowed: a reason of 1 to 4000 characters, or the doff checklist first",
         )
     before = _snapshot(clinical)
     now = utcnow()

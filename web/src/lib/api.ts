@@ -43,8 +43,35 @@ const csrf: Middleware = {
   },
 };
 
+/** The header that marks the console's own answer to a request that got no answer at all. */
+const NO_ANSWER_HEADER = "X-Limpact-No-Answer";
+
+/** What a form shows when its request got no answer: the server is down or the network gone. */
+export const NO_ANSWER_TEXT =
+  "No answer from the console: the connection to the server is lost. What you typed is kept: " +
+  "send it again when the connection is back (the banner shows it).";
+
+/** A request that got no answer (fetch rejected: the server is down, the network is gone) is
+ *  answered here with a 503 whose `detail` says so, so that every form shows it as it shows a
+ *  refusal (and keeps what was typed) instead of an unhandled rejection that leaves it busy.
+ *  An aborted request is left to reject as before. */
+const noAnswer: Middleware = {
+  onError({ error }) {
+    if (error instanceof DOMException && error.name === "AbortError") return;
+    return new Response(JSON.stringify({ detail: NO_ANSWER_TEXT }), {
+      status: 503,
+      headers: { "Content-Type": "application/json", [NO_ANSWER_HEADER]: "1" },
+    });
+  },
+};
+
+/** Whether `response` is the console's own answer to a request that got none (see above). */
+export function isNoAnswer(response: Response | undefined): boolean {
+  return response?.headers.get(NO_ANSWER_HEADER) === "1";
+}
+
 export const api = createClient<paths>({ baseUrl: "/", credentials: "same-origin" });
-api.use(csrf);
+api.use(noAnswer, csrf);
 
 /** The API's error answer in words: FastAPI's `detail`, a string or a list of field errors. */
 export function errorText(error: unknown): string {
@@ -60,14 +87,28 @@ export function errorText(error: unknown): string {
   return JSON.stringify(error);
 }
 
-/** Field errors of a 422 answer, keyed by the field's dotted path below the body. */
+/** The rejected value of a 422 item as a person typed it: a string in quotes (“ab”), a number
+ *  as is; null when the item has none or it is not a plain value. */
+function typed(input: unknown): string | null {
+  if (input === "") return "(empty)";
+  if (typeof input === "string") return input.length > 40 ? `“${input.slice(0, 40)}…”` : `“${input}”`;
+  if (typeof input === "number" || typeof input === "boolean") return String(input);
+  return null;
+}
+
+/** Field errors of a 422 answer, keyed by the field's dotted path below the body. A message
+ *  that does not name the rejected value (pydantic's "String should have at least 3
+ *  characters") gets it in front: “ab”: String should have at least 3 characters. */
 export function fieldErrors(error: unknown): Record<string, string> {
   const out: Record<string, string> = {};
   const detail = (error as { detail?: unknown } | null)?.detail;
   if (!Array.isArray(detail)) return out;
-  for (const d of detail as { loc?: (string | number)[]; msg?: string }[]) {
+  for (const d of detail as { loc?: (string | number)[]; msg?: string; input?: unknown }[]) {
     const loc = (d.loc ?? []).filter((p, i) => !(i === 0 && p === "body")).join(".");
-    out[loc] = out[loc] ? `${out[loc]}; ${d.msg ?? ""}` : (d.msg ?? "");
+    let msg = d.msg ?? "";
+    const value = typed(d.input);
+    if (value !== null && (d.input === "" || !msg.includes(String(d.input)))) msg = `${value}: ${msg}`;
+    out[loc] = out[loc] ? `${out[loc]}; ${msg}` : msg;
   }
   return out;
 }

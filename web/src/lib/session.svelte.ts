@@ -5,7 +5,7 @@
 // `idle_timeout_s` (since the last request) are kept in sessionStorage with the time of the last
 // answered request, so that a reload of the tab still knows when the server will end the login,
 // and `session.remainingS` counts down to whichever comes first.
-import { api, onAuthLost, setCsrfToken, type Schemas } from "./api";
+import { api, isNoAnswer, onAuthLost, setCsrfToken, type Schemas } from "./api";
 
 export type Role = Schemas["UserPublic"]["role"];
 const ORDER: Role[] = ["viewer", "operator", "clinician", "admin"];
@@ -57,7 +57,7 @@ class Session {
     api.use({
       onResponse: ({ response, request }) => {
         // Every answered request with the login moves the idle deadline on.
-        if (response.status !== 401 && !request.url.includes("/auth/")) this.touch();
+        if (response.status !== 401 && !isNoAnswer(response) && !request.url.includes("/auth/")) this.touch();
         return response;
       },
     });
@@ -120,7 +120,11 @@ class Session {
   }
 
   async refresh(): Promise<void> {
-    const { data } = await api.GET("/api/v1/auth/me");
+    const { data, response } = await api.GET("/api/v1/auth/me");
+    if (isNoAnswer(response)) {
+      this.checked = true; // no answer is not a logout: keep who is logged in
+      return;
+    }
     this.setUser((data as LoginUser | undefined) ?? null);
     if (data !== undefined) this.touch();
     this.checked = true;

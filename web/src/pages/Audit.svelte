@@ -4,6 +4,7 @@
   // reason, the anchors checked and any warning.
   import { onDestroy } from "svelte";
   import { api, errorText, fieldErrors, type Schemas } from "../lib/api";
+  import FieldError from "../lib/ui/FieldError.svelte";
   import { session } from "../lib/session.svelte";
 
   const PAGE = 50;
@@ -101,6 +102,10 @@
   onDestroy(() => clearInterval(timer));
 
   const err = (k: string): string | undefined => errors[`query.${k}`];
+  /** The input's description: its error (when there is one) and its hint. */
+  const described = (id: string, k: string, hint = true): string | undefined =>
+    [err(k) ? `err-${id}` : "", hint ? `hint-${id}` : ""].filter((x) => x !== "").join(" ") || undefined;
+  const FILTER_HINT = "up to 64 letters, digits and _ . : -";
   const json = (v: unknown): string => JSON.stringify(v, null, 1);
 </script>
 
@@ -141,14 +146,16 @@
   <form class="filters panel" aria-label="Filters" onsubmit={apply} novalidate>
     <div>
       <label for="a-action">Action (or a prefix ending in “.”)</label>
-      <input id="a-action" list="a-actions" bind:value={action} aria-invalid={err("action") ? "true" : undefined} />
+      <input id="a-action" list="a-actions" bind:value={action} aria-invalid={err("action") ? "true" : undefined} aria-describedby={described("a-action", "action")} />
       <datalist id="a-actions">{#each ACTIONS as a (a)}<option value={a}></option>{/each}</datalist>
-      {#if err("action")}<p class="field-error">{err("action")}</p>{/if}
+      <FieldError id="a-action" {errors} field="query.action" />
+      <p class="hint small" id="hint-a-action">{FILTER_HINT}</p>
     </div>
     <div>
       <label for="a-user">User name</label>
-      <input id="a-user" bind:value={username} aria-invalid={err("username") ? "true" : undefined} />
-      {#if err("username")}<p class="field-error">{err("username")}</p>{/if}
+      <input id="a-user" bind:value={username} aria-invalid={err("username") ? "true" : undefined} aria-describedby={described("a-user", "username")} />
+      <FieldError id="a-user" {errors} field="query.username" />
+      <p class="hint small" id="hint-a-user">{FILTER_HINT}</p>
     </div>
     <div>
       <label for="a-ttype">Object type</label>
@@ -159,18 +166,19 @@
     </div>
     <div>
       <label for="a-tid">Object id (patient, session…)</label>
-      <input id="a-tid" bind:value={targetId} aria-invalid={err("target_id") ? "true" : undefined} />
-      {#if err("target_id")}<p class="field-error">{err("target_id")}</p>{/if}
+      <input id="a-tid" bind:value={targetId} aria-invalid={err("target_id") ? "true" : undefined} aria-describedby={described("a-tid", "target_id")} />
+      <FieldError id="a-tid" {errors} field="query.target_id" />
+      <p class="hint small" id="hint-a-tid">{FILTER_HINT}</p>
     </div>
     <div>
       <label for="a-since">From (UTC)</label>
-      <input id="a-since" type="datetime-local" bind:value={since} aria-invalid={err("since") ? "true" : undefined} />
-      {#if err("since")}<p class="field-error">{err("since")}</p>{/if}
+      <input id="a-since" type="datetime-local" bind:value={since} aria-invalid={err("since") ? "true" : undefined} aria-describedby={described("a-since", "since", false)} />
+      <FieldError id="a-since" {errors} field="query.since" />
     </div>
     <div>
       <label for="a-until">Until (UTC)</label>
-      <input id="a-until" type="datetime-local" bind:value={until} aria-invalid={err("until") ? "true" : undefined} />
-      {#if err("until")}<p class="field-error">{err("until")}</p>{/if}
+      <input id="a-until" type="datetime-local" bind:value={until} aria-invalid={err("until") ? "true" : undefined} aria-describedby={described("a-until", "until", false)} />
+      <FieldError id="a-until" {errors} field="query.until" />
     </div>
     <div class="go">
       <button type="submit" class="primary">Filter</button>
@@ -220,6 +228,7 @@
   .filters { display: flex; flex-wrap: wrap; gap: 0 1.2rem; align-items: flex-start; }
   .go { padding-top: 2rem; display: flex; gap: 0.5rem; }
   .hint { color: var(--muted); font-size: 0.9rem; }
+  .hint.small { font-size: 0.8rem; margin: 0.1rem 0 0; max-width: 14rem; }
   .good { color: var(--ok); font-weight: 700; }
   .bad { color: #a4000f; font-weight: 700; }
   .warn { background: #fff4c2; padding: 0.3rem 0.5rem; border-radius: 4px; }

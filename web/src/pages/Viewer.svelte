@@ -2,12 +2,18 @@
   // The 3D view on its own page: live or the replay of a trial (by its id), and a link that
   // opens the view in a tab of its own.
   import View3D from "../lib/View3D.svelte";
-  import { api } from "../lib/api";
+  import { api, errorText } from "../lib/api";
+  import FieldError from "../lib/ui/FieldError.svelte";
+
+  const UUID = /^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$/i;
+  const ALLOWED = "the id of a recorded trial: 36 characters like 5f0c7a0e-8c1d-4f43-9d0e-2b1f7d3c9a11 (on the trial's results page)";
 
   let mode = $state<"live" | "replay">("live");
   let trialInput = $state("");
   let replaying = $state<string | undefined>(undefined);
   let message = $state("");
+  let errors = $state<Record<string, string>>({});
+  let checking = $state(false);
 
   async function goLive(): Promise<void> {
     replaying = undefined;
@@ -15,15 +21,25 @@
     message = r.data ? "Showing the live station." : `Could not switch: ${r.response.status}`;
   }
 
-  function replay(event: SubmitEvent): void {
+  /** Replay the trial typed in, once the server knows it: a bad id is said at the field and
+   *  the view stays as it was. */
+  async function replay(event: SubmitEvent): Promise<void> {
     event.preventDefault();
     const id = trialInput.trim();
-    if (id === "") {
-      message = "Type the id of a trial to replay.";
+    errors = {};
+    if (!UUID.test(id)) {
+      errors = { trial: `${id === "" ? "Nothing typed" : `“${id}” is not a trial id`}: type ${ALLOWED}.` };
+      return;
+    }
+    checking = true;
+    const { data, error, response } = await api.GET("/api/v1/trials/{trial_id}", { params: { path: { trial_id: id } } });
+    checking = false;
+    if (data === undefined) {
+      errors = { trial: response.status === 404 ? `No trial has the id “${id}”: type ${ALLOWED}.` : errorText(error) };
       return;
     }
     replaying = id;
-    message = `Replaying trial ${id}.`;
+    message = `Replaying trial ${id} (run ${data.run}).`;
   }
 
   function choose(next: "live" | "replay"): void {
@@ -45,8 +61,10 @@
   {#if mode === "replay"}
     <form onsubmit={replay}>
       <label for="replay-trial">Trial id</label>
-      <input id="replay-trial" bind:value={trialInput} autocomplete="off" />
-      <button type="submit">Replay</button>
+      <input id="replay-trial" bind:value={trialInput} autocomplete="off" aria-invalid={errors.trial ? "true" : undefined}
+        aria-describedby={errors.trial ? "err-replay-trial" : undefined} />
+      <button type="submit" disabled={checking}>Replay</button>
+      <FieldError id="replay-trial" {errors} field="trial" />
     </form>
   {/if}
   <a href="/viewer/" target="_blank" rel="noopener">Open in its own tab</a>

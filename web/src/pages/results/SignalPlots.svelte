@@ -5,7 +5,8 @@
   // window again, at full resolution when it holds few enough samples. Angles are shown in
   // degrees.
   import Chart from "../../lib/Chart.svelte";
-  import { api, errorText, type Schemas } from "../../lib/api";
+  import { api, errorText, fieldErrors, type Schemas } from "../../lib/api";
+  import FieldError from "../../lib/ui/FieldError.svelte";
 
   interface Props {
     trialId: string;
@@ -25,6 +26,8 @@
 
   let signals = $state<Schemas["TrialSignals"] | null>(null);
   let error = $state<string | null>(null);
+  /** A refused window, at its field (query.t0_s, query.t1_s). */
+  let windowErrors = $state<Record<string, string>>({});
   let loading = $state(false);
   let zoomed = $state(false);
   let fromS = $state(0);
@@ -48,10 +51,14 @@
     if (mine !== request) return; // a newer window was asked for meanwhile
     loading = false;
     if (data === undefined) {
-      error = errorText(err);
+      const f = fieldErrors(err);
+      const typed = window !== null && ("query.t0_s" in f || "query.t1_s" in f);
+      windowErrors = typed ? f : {};
+      error = typed ? null : errorText(err);
       return;
     }
     error = null;
+    windowErrors = {};
     signals = data;
     zoomed = window !== null;
     fromS = Number(data.t0_s.toFixed(3));
@@ -138,11 +145,17 @@
 <form class="typed" onsubmit={showTyped}>
   <div>
     <label for="signals-from">From (s)</label>
-    <input id="signals-from" type="number" step="0.001" min="0" bind:value={fromS} />
+    <input id="signals-from" type="number" step="0.001" min="0" bind:value={fromS}
+      aria-invalid={windowErrors["query.t0_s"] ? "true" : undefined}
+      aria-describedby={windowErrors["query.t0_s"] ? "err-signals-from" : undefined} />
+    <FieldError id="signals-from" errors={windowErrors} field="query.t0_s" />
   </div>
   <div>
     <label for="signals-to">To (s)</label>
-    <input id="signals-to" type="number" step="0.001" min="0" bind:value={toS} />
+    <input id="signals-to" type="number" step="0.001" min="0" bind:value={toS}
+      aria-invalid={windowErrors["query.t1_s"] ? "true" : undefined}
+      aria-describedby={windowErrors["query.t1_s"] ? "err-signals-to" : undefined} />
+    <FieldError id="signals-to" errors={windowErrors} field="query.t1_s" />
   </div>
   <button type="submit" disabled={loading}>Show this window</button>
 </form>
@@ -159,7 +172,9 @@
 
 <style>
   .toolbar { display: flex; gap: 1rem; align-items: center; justify-content: space-between; flex-wrap: wrap; }
-  .typed { display: flex; gap: 0.75rem; align-items: flex-end; margin: 0 0 0.5rem; }
+  .typed { display: flex; gap: 0.75rem; align-items: flex-start; margin: 0 0 0.5rem; }
+  .typed button { margin-top: 1.5rem; }
+  .typed :global(.field-error) { max-width: 16rem; }
   .typed input { width: 8rem; }
   .window { margin: 0.3rem 0; color: var(--muted); font-size: 0.92rem; }
 </style>

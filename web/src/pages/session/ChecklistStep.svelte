@@ -137,10 +137,12 @@
           {#if !session.can("clinician")}<span class="reason">Skipping needs the clinician role.</span>{/if}
         </p>
         {#if skipping}
-          <form onsubmit={(e) => next && skip(e, next)}>
+          <form onsubmit={(e) => next && skip(e, next)} novalidate>
             <label for="cl-skip">Why is “{next.title}” skipped? (audited)</label>
-            <input id="cl-skip" bind:value={skipReason} required aria-invalid={skipError ? "true" : undefined} aria-describedby="err-cl-skip" />
+            <input id="cl-skip" bind:value={skipReason} required aria-invalid={skipError ? "true" : undefined}
+              aria-describedby={skipError ? "err-cl-skip hint-cl-skip" : "hint-cl-skip"} />
             {#if skipError}<p id="err-cl-skip" class="field-error">{skipError}</p>{/if}
+            <p id="hint-cl-skip" class="hint">3 to 1000 characters, on one line.</p>
             <p><button type="submit" disabled={busy}>Skip the step</button></p>
           </form>
         {/if}

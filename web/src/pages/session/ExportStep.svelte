@@ -4,7 +4,7 @@
   // blob-URL download link named as the server's Content-Disposition says. Closing needs a
   // reason when the doff checklist is not complete.
   import { onDestroy } from "svelte";
-  import { api, csrfToken, errorText } from "../../lib/api";
+  import { api, csrfToken, errorText, fieldErrors } from "../../lib/api";
   import { session } from "../../lib/session.svelte";
   import { checklist, type SessionState } from "./steps";
 
@@ -98,7 +98,7 @@
     });
     closing = false;
     if (!response.ok) {
-      closeError = errorText(err);
+      closeError = fieldErrors(err).reason ?? errorText(err);
       return;
     }
     await reload();
@@ -140,11 +140,13 @@
       <p role="status" class="ok">The session was closed {st.session.closed_at ? new Date(st.session.closed_at).toLocaleString() : ""}.</p>
       <p><a href="#/sessions">Back to the sessions</a></p>
     {:else}
-      <form onsubmit={close}>
+      <form onsubmit={close} novalidate>
         <p>{doffed ? "The doff checklist is complete." : "The doff checklist is not complete: closing needs a reason (audited)."}</p>
         <label for="close-reason">Reason{doffed ? " (optional)" : ""}</label>
-        <input id="close-reason" bind:value={closeReason} required={!doffed} />
-        {#if closeError}<p role="alert" class="field-error">{closeError}</p>{/if}
+        <input id="close-reason" bind:value={closeReason} required={!doffed} aria-invalid={closeError ? "true" : undefined}
+          aria-describedby={closeError ? "err-close-reason hint-close-reason" : "hint-close-reason"} />
+        {#if closeError}<p id="err-close-reason" role="alert" class="field-error">{closeError}</p>{/if}
+        <p id="hint-close-reason" class="reason">{doffed ? "Optional; at most 4000 characters." : "Needed: why the doff checklist is not complete (up to 4000 characters)."}</p>
         <p><button class="primary" type="submit" disabled={closing || !session.can("operator")}>Close the session</button></p>
       </form>
     {/if}

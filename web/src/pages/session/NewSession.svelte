@@ -1,6 +1,7 @@
 <script lang="ts">
   // Open a session: pick a patient (searchable), add a note, open it, go to its first step.
   import { api, errorText, fieldErrors, type Schemas } from "../../lib/api";
+  import FieldError from "../../lib/ui/FieldError.svelte";
   import { route } from "../../lib/router.svelte";
   import { session } from "../../lib/session.svelte";
 
@@ -9,6 +10,7 @@
   let patientId = $state("");
   let notes = $state("");
   let error = $state<string | null>(null);
+  let errors = $state<Record<string, string>>({});
   let busy = $state(false);
 
   async function load(): Promise<void> {
@@ -31,11 +33,17 @@
       return;
     }
     busy = true;
+    error = null;
+    errors = {};
     const { data, error: err } = await api.POST("/api/v1/sessions", { body: { patient_id: patientId, notes } });
     busy = false;
     if (data === undefined) {
       const f = fieldErrors(err);
-      error = Object.keys(f).length ? Object.entries(f).map(([k, v]) => `${k}: ${v}`).join("; ") : errorText(err);
+      errors = f;
+      const other = Object.entries(f).filter(([k]) => k !== "notes");
+      error = Object.keys(f).length === 0 ? errorText(err)
+        : other.length > 0 ? other.map(([k, v]) => `${k}: ${v}`).join("; ")
+        : "No session was opened: correct the field marked above.";
       return;
     }
     route.go(`/sessions/${data.id}/patient`);
@@ -54,7 +62,10 @@
   </select>
   {#if patients.length === 0}<p>No patient matches. <a href="#/patients">Create one on the patients page</a>.</p>{/if}
   <label for="ns-notes">Notes</label>
-  <textarea id="ns-notes" rows="2" bind:value={notes}></textarea>
+  <textarea id="ns-notes" rows="2" bind:value={notes} aria-invalid={errors.notes ? "true" : undefined}
+    aria-describedby={errors.notes ? "err-ns-notes hint-ns-notes" : "hint-ns-notes"}></textarea>
+  <FieldError id="ns-notes" {errors} field="notes" />
+  <p class="hint" id="hint-ns-notes">Up to 4000 characters.</p>
   {#if error}<p role="alert" class="field-error">{error}</p>{/if}
   <p>
     <button class="primary" type="submit" disabled={busy || !session.can("operator")}>Open the session</button>
@@ -65,5 +76,6 @@
 
 <style>
   input, select, textarea { width: 100%; max-width: 40rem; }
-  .reason { color: var(--muted); }
+  .reason, .hint { color: var(--muted); }
+  .hint { font-size: 0.85rem; margin: 0.1rem 0 0; }
 </style>

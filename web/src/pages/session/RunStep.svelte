@@ -263,7 +263,8 @@
       <form class="return" onsubmit={resetFault}>
         <p><strong>A fault is latched{safety?.faults.length ? `: ${safety.faults.join(", ")}` : ""}.</strong> No trial starts until it is reset.</p>
         <label for="reset-reason">Why the fault may be reset (audited)</label>
-        <input id="reset-reason" bind:value={resetReason} required />
+        <input id="reset-reason" bind:value={resetReason} required aria-describedby="hint-reset-reason" />
+        <span id="hint-reset-reason" class="reason">At least 3 characters: the button waits for them.</span>
         <button type="submit" disabled={resetting || resetReason.trim().length < 3 || !session.can("operator")}>Reset the fault</button>
       </form>
     {/if}
