@@ -96,9 +96,22 @@ function typed(input: unknown): string | null {
   return null;
 }
 
+/** Whether `msg` names `value` as a whole (172 in "height 172 m", not 1 in "less than 10"). */
+function mentions(msg: string, value: string): boolean {
+  let at = msg.indexOf(value);
+  while (at >= 0) {
+    const before = at === 0 ? "" : msg[at - 1];
+    const after = msg[at + value.length] ?? "";
+    if (!/[0-9A-Za-z.]/.test(before) && !/[0-9A-Za-z]/.test(after)) return true;
+    at = msg.indexOf(value, at + 1);
+  }
+  return false;
+}
+
 /** Field errors of a 422 answer, keyed by the field's dotted path below the body. A message
  *  that does not name the rejected value (pydantic's "String should have at least 3
- *  characters") gets it in front: “ab”: String should have at least 3 characters. */
+ *  characters") gets it in front: “ab”: String should have at least 3 characters (a password:
+ *  only its length). */
 export function fieldErrors(error: unknown): Record<string, string> {
   const out: Record<string, string> = {};
   const detail = (error as { detail?: unknown } | null)?.detail;
@@ -106,8 +119,10 @@ export function fieldErrors(error: unknown): Record<string, string> {
   for (const d of detail as { loc?: (string | number)[]; msg?: string; input?: unknown }[]) {
     const loc = (d.loc ?? []).filter((p, i) => !(i === 0 && p === "body")).join(".");
     let msg = d.msg ?? "";
-    const value = typed(d.input);
-    if (value !== null && (d.input === "" || !msg.includes(String(d.input)))) msg = `${value}: ${msg}`;
+    // A password is never echoed on the screen: its length stands for it.
+    const secret = loc.includes("password") && typeof d.input === "string";
+    const value = secret ? `(${(d.input as string).length} characters)` : typed(d.input);
+    if (value !== null && (secret || d.input === "" || !mentions(msg, String(d.input)))) msg = `${value}: ${msg}`;
     out[loc] = out[loc] ? `${out[loc]}; ${msg}` : msg;
   }
   return out;
