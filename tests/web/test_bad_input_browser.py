@@ -5,15 +5,16 @@ reads it with the field) names the bad value and what is allowed, nothing is sto
 is gone. Last, a lost connection during a submit: the server is killed, the form says so and
 keeps what was typed, and after the restart the same form goes through without a reload.
 
+The login form is the one form whose error names no value and no range, on purpose: a wrong
+user name or password marks both fields with "wrong user name or password", without saying which
+of the two is wrong (that would tell a stranger which user names exist).
+
 Forms tested elsewhere: the new patient (height, test_workflow_browser.py), the protocol editor
 with its block form (amplitude) and the new user (user name, test_admin_pages_browser.py), the
 two new passwords that differ at the first login (test_first_login_browser.py).
 
 Forms with no free input that can be bad, so no test here:
 
-- the login form: a wrong user name or password is refused in words
-  (test_smoke_browser.py), on purpose without saying which of the two is wrong (that would tell
-  a stranger which user names exist); there is no range to name.
 - the protocol library's filters: a text to search for (any text is a valid search, shown as
   "0 of n shown") and selects.
 - the export of a session (ExportStep): a checkbox and a button.
@@ -100,6 +101,25 @@ def unexpected(errors: list[str]) -> list[str]:
 def trial(console: Console) -> dict[str, str]:
     """A completed short trial (for the replay and the signal window)."""
     return run_trial(console, f"BI-T-{tag()}", stretch_protocol(f"bad input {tag()}", 3.0))
+
+
+# --- the login ---------------------------------------------------------------------------------
+def test_login_marks_both_fields_and_logs_nobody_in(
+    page: Page, console: Console, errors: list[str]
+) -> None:
+    page.goto(console.url + "/")
+    name, password = page.get_by_label("User name"), page.get_by_label("Password")
+    name.fill("viewer")
+    password.fill("not-the-password")
+    page.get_by_role("button", name="Log in").click()
+    for field in (name, password):
+        assert_field_error(field, "wrong user name or password")
+    assert page.request.get(console.url + "/api/v1/auth/me").status == 401  # no login
+    password.fill(console.passwords["viewer"])
+    page.get_by_role("button", name="Log in").click()
+    expect(page.get_by_role("navigation", name="Main")).to_be_visible()
+    assert page.request.get(console.url + "/api/v1/auth/me").json()["username"] == "viewer"
+    assert unexpected(errors) == [], errors
 
 
 # --- patients: an edit ---------------------------------------------------------------------

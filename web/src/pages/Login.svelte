@@ -96,11 +96,15 @@
     </form>
   {:else}
     <form onsubmit={submit}>
+      <!-- A refused login marks both fields: the server does not say which of the two is wrong
+           (that would tell a stranger which user names exist). -->
       <label for="username">User name</label>
-      <input id="username" autocomplete="username" bind:value={username} required />
+      <input id="username" autocomplete="username" bind:value={username} required
+        aria-invalid={error ? "true" : undefined} aria-describedby={error ? "login-error" : undefined} />
       <label for="password">Password</label>
-      <input id="password" type="password" autocomplete="current-password" bind:value={password} required />
-      {#if error}<p class="field-error" role="alert">{error}</p>{/if}
+      <input id="password" type="password" autocomplete="current-password" bind:value={password} required
+        aria-invalid={error ? "true" : undefined} aria-describedby={error ? "login-error" : undefined} />
+      {#if error}<p id="login-error" class="field-error" role="alert">{error}</p>{/if}
       <p><button class="primary" type="submit" disabled={busy}>Log in</button></p>
     </form>
   {/if}

@@ -91,8 +91,16 @@
   }
   form {
     display: flex;
+    flex-wrap: wrap;
     gap: 0.5rem;
     align-items: center;
+    max-width: 44rem;
+  }
+  #replay-trial {
+    width: 23rem;
+  }
+  form :global(.field-error) {
+    flex-basis: 100%;
   }
   .message {
     min-height: 1.2em;
