@@ -53,52 +53,55 @@ def test_page_has_no_serious_violation(page: Page, console: Console, where: str)
     assert _serious(Axe().run(page)) == [], where
 
 
-# Every control reachable by Tab: the list of the page's focusable controls (one per radio
-# group: Tab stops at the group, the arrow keys move inside it) must be a subset of where
-# Tab took the focus. Controls are told apart by their index in the document.
-_CONTROLS_JS = """() => {
-  const all = [...document.querySelectorAll('*')];
+# Every control reachable by Tab: each focusable control of the page (one per radio group: Tab
+# stops at the group, the arrow keys move inside it) is tagged, and Tab, pressed twice round the
+# page, must give the focus to every tagged one. A page whose controls changed meanwhile (its
+# data arrived late on a loaded machine) is tried again.
+_TAG_JS = """() => {
+  for (const e of document.querySelectorAll('[data-kbd]')) e.removeAttribute('data-kbd');
   const groups = new Set();
-  const out = [];
+  let k = 0;
   for (const e of document.querySelectorAll(
       'a[href], button, input, select, textarea, iframe, [tabindex]')) {
     if (e.disabled || e.tabIndex < 0 || e.offsetParent === null) continue;
+    let target = e;
     if (e.type === 'radio' && e.name) {
       if (groups.has(e.name)) continue;
       groups.add(e.name);
-      const checked = document.querySelector(`input[type=radio][name="${e.name}"]:checked`);
-      if (checked) { out.push(all.indexOf(checked)); continue; }
+      target = document.querySelector(`input[type=radio][name="${e.name}"]:checked`) || e;
     }
-    out.push(all.indexOf(e));
+    target.setAttribute('data-kbd', String(k++));
   }
-  return out;
+  return k;
 }"""
 
 _FOCUSED_JS = """() => {
   const e = document.activeElement;
-  return e && e !== document.body ? [...document.querySelectorAll('*')].indexOf(e) : -1;
+  return e && e.hasAttribute('data-kbd') ? Number(e.getAttribute('data-kbd')) : -1;
 }"""
 
-_NAME_JS = """(i) => { const e = [...document.querySelectorAll('*')][i];
-  return e.tagName + ' ' + (e.id || e.getAttribute('href') || e.getAttribute('aria-label')
-    || e.textContent || '').trim().slice(0, 50); }"""
+_STILL_TAGGED_JS = "() => document.querySelectorAll('[data-kbd]').length"
+
+_NAME_JS = """(k) => { const e = document.querySelector(`[data-kbd="${k}"]`);
+  return e ? e.tagName + ' ' + (e.id || e.getAttribute('href') || e.getAttribute('aria-label')
+    || e.textContent || '').trim().slice(0, 50) : `control ${k} (gone)`; }"""
 
 
-def _tab_through(page: Page) -> tuple[list[int], set[int]]:
-    """The page's focusable controls, and every control Tab gave the focus to (twice round)."""
-    controls = page.evaluate(_CONTROLS_JS)
-    page.locator("body").focus()
-    seen: set[int] = set()
-    for _ in range(2 * len(controls) + 5):
-        page.keyboard.press("Tab")
-        seen.add(page.evaluate(_FOCUSED_JS))
-    return controls, seen
-
-
-def _assert_every_control_reached(page: Page, where: str) -> None:
-    controls, seen = _tab_through(page)
-    assert len(controls) >= 3, f"{where}: only {len(controls)} controls"
-    missed = [page.evaluate(_NAME_JS, i) for i in controls if i not in seen]
+def _assert_every_control_reached(page: Page, where: str, attempts: int = 3) -> None:
+    for attempt in range(attempts):
+        n = int(page.evaluate(_TAG_JS))
+        page.locator("body").focus()
+        seen: set[int] = set()
+        for _ in range(2 * n + 5):
+            page.keyboard.press("Tab")
+            seen.add(int(page.evaluate(_FOCUSED_JS)))
+        stable = int(page.evaluate(_STILL_TAGGED_JS)) == n
+        if stable or attempt == attempts - 1:
+            break
+        page.wait_for_timeout(1000)  # the page re-rendered while Tab went round: again
+    assert stable, f"{where}: the page's controls kept changing while Tab went round"
+    assert n >= 3, f"{where}: only {n} controls"
+    missed = [page.evaluate(_NAME_JS, k) for k in range(n) if k not in seen]
     assert missed == [], f"{where}: Tab never reaches {missed}"
 
 
