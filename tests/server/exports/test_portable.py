@@ -8,6 +8,7 @@ after a round trip, and every refusal is checked to leave the target as it was.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -21,12 +22,24 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sqlalchemy import select
+from fastapi.testclient import TestClient
+from pydantic import SecretStr
+from sqlalchemy import func, select
 
 from controller.control.station import CHANNELS
 from server.core.security import Passwords
 from server.db.engine import Database
-from server.db.models import AuditEntry, Base, Protocol, Trial, User, utcnow
+from server.app import create_app
+from server.db.models import (
+    AuditEntry,
+    Base,
+    Protocol,
+    RecordingChunk,
+    RecordingStore,
+    Trial,
+    User,
+    utcnow,
+)
 from server.domain import audit
 from server.domain.checklists import DON_TEMPLATE
 from server.exports.portable import (
@@ -37,6 +50,9 @@ from server.exports.portable import (
     export_archive,
     import_archive,
 )
+from server.exports.bids import SESSION_JSON
+from server.trials import chunks
+from server.trials.chunks import read_stored, stored_state
 from server.trials.recording import TrialRecorder
 from tests.server.conftest import (
     FIT,
@@ -44,11 +60,13 @@ from tests.server.conftest import (
     Api,
     _empty_postgres,
     drop_postgres_database,
+    make_settings,
     new_postgres_database,
 )
 
 NAMES = [n for n, _ in CHANNELS]
-TARGET_KEY = audit.audit_key("target-installation-secret-" + "x" * 20)
+TARGET_SECRET = "target-installation-secret-" + "x" * 20
+TARGET_KEY = audit.audit_key(TARGET_SECRET)
 
 
 # -- fixtures ------------------------------------------------------------------------------------
@@ -662,3 +680,92 @@ def test_the_package_re_exports_each_direction() -> None:
         for name in module.__all__:
             assert getattr(portable, name) is getattr(module, name)
     assert set(portable.__all__) == {*manifest.__all__, *export.__all__, *importer.__all__}
+
+
+# -- issue 16: an imported installation's recordings, for every station -------------------------
+
+
+def _archived_recordings(archive: Path) -> dict[str, bytes]:
+    """trial id -> the recording's bytes, as the archive holds them."""
+    with zipfile.ZipFile(archive) as zf:
+        manifest = json.loads(zf.read("manifest.json"))
+        return {r["trial_id"]: zf.read(r["member"]) for r in manifest["recordings"]}
+
+
+def _chunk_rows(db: Database) -> list[tuple[str, int, int, int]]:
+    """(trial, seq, byte offset, bytes) of every stored chunk."""
+    with db.reader() as s:
+        rows = s.execute(
+            select(
+                RecordingChunk.trial_id,
+                RecordingChunk.seq,
+                RecordingChunk.byte_offset,
+                func.length(RecordingChunk.payload),
+            ).order_by(RecordingChunk.trial_id, RecordingChunk.seq)
+        ).all()
+    return [(t, int(q), int(o), int(n)) for t, q, o, n in rows]
+
+
+@contextlib.contextmanager
+def _station(data_dir: Path, url: str) -> Iterator[Api]:
+    """Another station of the target installation: its own data directory, the same database
+    and installation key (no monitor: no catch-up of local files at its start)."""
+    settings = make_settings(data_dir, url, secret_key=SecretStr(TARGET_SECRET))
+    app = create_app(settings, monitor=False, migrate=False)
+    with TestClient(app) as client:
+        yield Api(client=client, services=app.state.services)
+    app.state.services.db.close()
+
+
+def test_an_imported_recording_is_in_the_database_for_every_station(
+    source: tuple[Api, Path, dict[str, Any]], target_url: str, tmp_path: Path
+) -> None:
+    """Imported at station A, read at station B (same database, a data directory without the
+    files): the results' signals, the session export and B's own portable export have the
+    recordings with the archive's bytes. On SQLite (one station) the chunks are there too."""
+    api, data_dir, made = source
+    out = tmp_path / "all.zip"
+    export_archive(db=api.services.db, key=api.services.audit_key, data_dir=data_dir, out=out)
+    archived = _archived_recordings(out)
+    assert set(archived) == set(made["trials"]) and len(archived) == 4
+    seen: list[Progress] = []
+    db = Database.open(target_url)
+    try:
+        result = import_archive(
+            db=db, key=TARGET_KEY, data_dir=tmp_path / "station-a", archive=out, progress=seen.append
+        )
+        assert result.recordings == 4
+    finally:
+        db.close()
+
+    station_b = tmp_path / "station-b"
+    with _station(station_b, target_url) as b:
+        headers = b.as_role("clinician")
+        for tid in archived:
+            r = b.client.get(f"/api/v1/trials/{tid}/signals", headers=headers)
+            assert r.status_code == 200, r.text
+        for sid in made["sessions"]:
+            r = b.client.post(f"/api/v1/sessions/{sid}/export", json={}, headers=headers)
+            assert r.status_code == 200, r.text
+            with zipfile.ZipFile(io.BytesIO(r.content)) as zf:
+                listed = json.loads(zf.read(SESSION_JSON))["trials"]
+            assert len(listed) == 2
+            for t in listed:
+                assert t["recording_source"] == "database", t
+                want = hashlib.sha256(archived[t["trial_id"]]).hexdigest()
+                assert t["recording_sha256"] == want and t["recording_sha256_verified"], t
+        again = tmp_path / "from-b.zip"
+        export_archive(db=b.services.db, key=TARGET_KEY, data_dir=station_b, out=again)
+        assert _archived_recordings(again) == archived
+    assert not (station_b / "recordings").exists()  # B read them all from the database
+    db = Database.open(target_url)
+    try:
+        with db.reader() as s:
+            for tid, blob in archived.items():
+                assert stored_state(s, tid)[1:] == (len(blob), True), tid
+                sha = hashlib.sha256(blob).hexdigest()
+                assert read_stored(s, tid, expected_sha256=sha) == blob
+    finally:
+        db.close()
+    stored = [p for p in seen if p.action == "storing" and p.item == "recordings"]
+    assert stored and stored[-1].done == stored[-1].total == sum(map(len, archived.values()))
