@@ -659,9 +659,17 @@ def _import(args: argparse.Namespace) -> int:
         )
     finally:
         db.close()
+    if result.resumed:
+        print(
+            f"{args.archive} (sha256 {result.archive_sha256}) was imported here before: "
+            f"nothing imported again; stored {result.recordings_stored} of its "
+            f"{result.recordings} recordings in the database (the others were there)"
+        )
+        return 0
     print(
         f"imported {_counts(result.counts)}, {result.recordings} recordings from "
-        f"{args.archive} (sha256 {result.archive_sha256})"
+        f"{args.archive} (sha256 {result.archive_sha256}); {result.recordings_stored} "
+        "recordings stored in the database for every station"
     )
     if result.users_mapped:
         print(f"mapped to the existing accounts: {', '.join(result.users_mapped)}")

@@ -11,8 +11,17 @@
   revision is refused; an older one is read, columns it lacks take their defaults), that the
   target is empty and every member's SHA-256. Then, in one transaction, it inserts every row,
   copies the recordings (each checked against its trial's ``recording_sha256`` while it is
-  copied; an existing file is never overwritten), appends the audit rows and commits. Any
-  failure rolls the transaction back and removes the files it copied.
+  copied; an existing file is never overwritten: one with the archive's bytes exactly, left by
+  an import that was killed, is kept), appends the audit rows and commits. Any failure rolls
+  the transaction back and removes the files it copied.
+* **Recordings for every station**: after that commit, every recording is stored in the
+  database's chunks (:func:`server.trials.chunks.store_file`, from the file just copied, its
+  SHA-256 checked again), so that every station of the installation reads it, not only the
+  one whose data directory holds the file. This step is resumable rather than atomic: the
+  chunks of each recording are marked complete only once all are in with the right checksum,
+  and :func:`import_archive` run again with the same archive on an installation that holds its
+  ``database.import`` row stores what is missing (from the local file, or else from the
+  archive) instead of refusing the target as not empty; nothing is stored twice.
 * **Users** come without their password hashes: an imported account keeps its id, name, role
   and state but can log in only after ``limpact user passwd NAME``. A name that exists already
   in the target (the target's own ``admin``) is not imported: every reference to the archived
@@ -49,7 +58,7 @@ from sqlalchemy.orm import Session
 from server.core.roles import Role
 from server.db.engine import Database
 from server.db.migrate import alembic_config, current_revision
-from server.db.models import Protocol, User, UTCDateTime, new_id
+from server.db.models import AuditEntry, Protocol, Trial, User, UTCDateTime, new_id
 from server.domain import audit
 from server.exports.portable.manifest import (
     _BATCH_ROWS,
@@ -69,6 +78,7 @@ from server.exports.portable.manifest import (
     _table,
     read_manifest,
 )
+from server.trials.chunks import store_file, stored_state
 from server.trials.recording import sha256_file
 
 __all__ = [
@@ -113,6 +123,11 @@ class ImportResult:
     users_created: list[str] = field(default_factory=list)
     users_mapped: list[str] = field(default_factory=list)
     audit_rows_imported: int = 0
+    #: Recordings this run stored in the database's chunks (the others were there already).
+    recordings_stored: int = 0
+    #: The archive had been imported here before: this run only completed its recordings'
+    #: copy in the database (``recordings_stored`` of them), nothing else changed.
+    resumed: bool = False
 
 
 def _check_revision(db: Database, revision: str) -> None:
@@ -317,6 +332,7 @@ class _RecordingPlan:
     info: RecordingInfo
     dest: Path
     expected_sha256: str | None
+    present: bool = False  # the file is there with the archive's bytes (a killed import's)
 
 
 def _destination(data_dir: Path, trial_id: str, rel: str) -> Path:
@@ -333,6 +349,16 @@ def _destination(data_dir: Path, trial_id: str, rel: str) -> Path:
             f"trial {trial_id} has recording_path {rel!r}, which leads out of the data directory"
         )
     return dest
+
+
+def _same_file(path: Path, info: RecordingInfo) -> bool:
+    """``path`` is a file with exactly the archive's bytes of this recording."""
+    return (
+        path.is_file()
+        and not path.is_symlink()
+        and path.stat().st_size == info.bytes
+        and sha256_file(path) == info.sha256
+    )
 
 
 def _plan_recordings(
@@ -363,13 +389,16 @@ def _plan_recordings(
         dest = _destination(data_dir, info.trial_id, rel)
         if dest in dests:
             raise PortableError(f"two trials have the recording_path {rel!r}")
-        if dest.exists():
+        present = _same_file(dest, info)
+        if dest.exists() and not present:
             raise PortableError(
                 f"{dest} exists already (recording of trial {info.trial_id}); import never "
                 "overwrites a file: use a new --data-dir"
             )
         dests.add(dest)
-        plans[info.trial_id] = _RecordingPlan(info=info, dest=dest, expected_sha256=expected)
+        plans[info.trial_id] = _RecordingPlan(
+            info=info, dest=dest, expected_sha256=expected, present=present
+        )
     return plans
 
 
@@ -405,9 +434,21 @@ def import_archive(
     with zf:
         manifest = read_manifest(zf)
         _check_revision(db, manifest.schema_revision)
+        archive_sha: str | None = None
         with db.reader() as session:
-            _check_empty(session)
+            try:
+                _check_empty(session)
+            except PortableError:
+                archive_sha = sha256_file(archive)
+                if not _imported_before(session, archive_sha):
+                    raise
+                resume = True
+            else:
+                resume = False
         _check_members(zf, manifest, report)
+        if resume:
+            assert archive_sha is not None
+            return _resume(db, zf, manifest, data_dir, archive_sha, report)
         plans = _plan_recordings(zf, manifest, data_dir)
         archive_sha = sha256_file(archive)
         copied: list[Path] = []
@@ -429,7 +470,145 @@ def import_archive(
             if isinstance(exc, OSError):
                 raise PortableError(f"the import failed and nothing was changed: {exc}") from None
             raise
+        # Committed: now the database's copy of each recording, for every station.
+        jobs = [(tid, p.info, p.expected_sha256) for tid, p in plans.items()]
+        result.recordings_stored = _store_recordings(db, zf, data_dir, jobs, report)
     return result
+
+
+def _imported_before(session: Session, archive_sha: str) -> bool:
+    """This installation holds the ``database.import`` row of the archive with this SHA-256."""
+    q = select(AuditEntry.seq).where(
+        AuditEntry.action == "database.import",
+        AuditEntry.target_type == "archive",
+        AuditEntry.target_id == archive_sha,
+    )
+    return session.execute(q.limit(1)).first() is not None
+
+
+def _resume(
+    db: Database,
+    zf: zipfile.ZipFile,
+    manifest: Manifest,
+    data_dir: Path,
+    archive_sha: str,
+    report: ProgressFn,
+) -> ImportResult:
+    """The archive was imported here before: store the recordings the database still lacks
+    (an import interrupted after its commit, or repeated); nothing else is changed."""
+    jobs: list[tuple[str, RecordingInfo, str | None]] = []
+    with db.reader() as session:
+        for info in manifest.recordings:
+            trial = session.get(Trial, info.trial_id)
+            if trial is None:
+                continue  # deleted since it was imported: nothing to store
+            expected = trial.recording_sha256
+            if expected is not None and expected != info.sha256:
+                raise PortableError(
+                    f"the archive's recording of trial {info.trial_id} has SHA-256 "
+                    f"{info.sha256} but the imported trial says {expected}; nothing was stored"
+                )
+            jobs.append((info.trial_id, info, expected))
+    stored = _store_recordings(db, zf, data_dir, jobs, report)
+    recording_bytes = sum(info.bytes for info in manifest.recordings)
+    return ImportResult(
+        archive_sha256=archive_sha,
+        counts=dict(manifest.counts),
+        recordings=len(manifest.recordings),
+        recording_bytes=recording_bytes,
+        recordings_stored=stored,
+        resumed=True,
+    )
+
+
+def _store_recordings(
+    db: Database,
+    zf: zipfile.ZipFile,
+    data_dir: Path,
+    jobs: list[tuple[str, RecordingInfo, str | None]],
+    report: ProgressFn,
+) -> int:
+    """Store each (trial id, archive recording, the trial's SHA-256) in the database's chunks
+    unless it is complete there; returns how many were stored. The bytes come from the trial's
+    file in ``data_dir`` when it has the archive's, else from the archive (through a
+    temporary file beside the recordings, removed after)."""
+    total = sum(info.bytes for _, info, _ in jobs)
+    done = 0
+    stored = 0
+    report(Progress("storing", "recordings", 0, total, "bytes"))
+    for trial_id, info, expected in jobs:
+        with db.reader() as session:
+            complete = stored_state(session, trial_id)[2]
+        if not complete:
+            _store_one(db, zf, data_dir, trial_id, info, expected)
+            stored += 1
+        done += info.bytes
+        report(Progress("storing", "recordings", done, total, "bytes"))
+    return stored
+
+
+def _store_one(
+    db: Database,
+    zf: zipfile.ZipFile,
+    data_dir: Path,
+    trial_id: str,
+    info: RecordingInfo,
+    expected: str | None,
+) -> None:
+    again = (
+        "the imported rows and files are in; run the same limpact import again to store the "
+        "rest (it stores only what is missing)"
+    )
+    want = expected or info.sha256
+    local = _destination(data_dir, trial_id, info.recording_path)
+    temporary: Path | None = None
+    try:
+        if _same_file(local, info):
+            source = local
+        else:  # imported at another data directory: take the archive's bytes
+            temporary = source = _extract(zf, data_dir, trial_id, info)
+        try:
+            complete = store_file(db, trial_id, source, want)
+        except ValueError as exc:
+            raise PortableError(
+                f"the recording of trial {trial_id} is not stored in the database: {exc}"
+            ) from None
+        except SQLAlchemyError as exc:
+            orig = getattr(exc, "orig", None) or exc
+            msg = str(orig).splitlines()[0] if str(orig) else type(orig).__name__
+            raise PortableError(
+                f"the database failed while it stored the recording of trial {trial_id} "
+                f"({msg}); {again}"
+            ) from None
+        if not complete:
+            raise PortableError(
+                f"the recording of trial {trial_id} could not be stored completely in the "
+                f"database; {again}"
+            )
+    finally:
+        if temporary is not None:
+            temporary.unlink(missing_ok=True)
+
+
+def _extract(zf: zipfile.ZipFile, data_dir: Path, trial_id: str, info: RecordingInfo) -> Path:
+    """The archive's recording of ``trial_id`` as a temporary file, its SHA-256 checked."""
+    data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    path = data_dir / f".import-{trial_id}-{os.getpid()}.arrows.part"
+    sha = hashlib.sha256()
+    try:
+        with zf.open(info.member) as fin, open(path, "wb") as fout:
+            for chunk in _chunks(fin):
+                fout.write(chunk)
+                sha.update(chunk)
+        if sha.hexdigest() != info.sha256:
+            raise PortableError(
+                f"archive member {info.member!r} (recording of trial {trial_id}) has SHA-256 "
+                f"{sha.hexdigest()}, the manifest says {info.sha256}; nothing of it was stored"
+            )
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    return path
 
 
 def _load(
@@ -573,6 +752,10 @@ def _copy_recordings(
     last_report = 0
     report(Progress("copying", "recordings", 0, total, "bytes"))
     for trial_id, plan in plans.items():
+        if plan.present:  # a killed import's copy, with the archive's bytes (checked)
+            _check_recording(trial_id, plan, plan.info.sha256)
+            done += plan.info.bytes
+            continue
         plan.dest.parent.mkdir(parents=True, exist_ok=True)
         sha = hashlib.sha256()
         with zf.open(plan.info.member) as fin, open(plan.dest, "xb") as fout:
@@ -592,12 +775,16 @@ def _copy_recordings(
                 f"archive member {plan.info.member!r} changed while it was copied "
                 f"(SHA-256 {got}); nothing was imported"
             )
-        if plan.expected_sha256 is not None and got != plan.expected_sha256:
-            raise PortableError(
-                f"the recording of trial {trial_id} ({plan.info.member}) has SHA-256 {got} but "
-                f"the trial says {plan.expected_sha256}; nothing was imported"
-            )
+        _check_recording(trial_id, plan, got)
     report(Progress("copying", "recordings", done, total, "bytes"))
+
+
+def _check_recording(trial_id: str, plan: _RecordingPlan, got: str) -> None:
+    if plan.expected_sha256 is not None and got != plan.expected_sha256:
+        raise PortableError(
+            f"the recording of trial {trial_id} ({plan.info.member}) has SHA-256 {got} but "
+            f"the trial says {plan.expected_sha256}; nothing was imported"
+        )
 
 
 def _load_audit(

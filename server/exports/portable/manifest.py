@@ -77,7 +77,8 @@ class PortableError(ValueError):
 
 @dataclass(frozen=True)
 class Progress:
-    """How far a long step is: ``action`` (exporting, verifying, importing, copying) of
+    """How far a long step is: ``action`` (exporting, verifying, importing, copying, storing:
+    the recordings into the database's chunks) of
     ``item`` (a table, ``recordings`` or ``archive``), ``done`` of ``total`` ``unit``
     (``rows`` or ``bytes``)."""
 

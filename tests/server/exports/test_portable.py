@@ -27,9 +27,9 @@ from pydantic import SecretStr
 from sqlalchemy import func, select
 
 from controller.control.station import CHANNELS
+from server.app import create_app
 from server.core.security import Passwords
 from server.db.engine import Database
-from server.app import create_app
 from server.db.models import (
     AuditEntry,
     Base,
@@ -42,6 +42,7 @@ from server.db.models import (
 )
 from server.domain import audit
 from server.domain.checklists import DON_TEMPLATE
+from server.exports.bids import SESSION_JSON
 from server.exports.portable import (
     IMPORTED_PASSWORD_HASH,
     TABLES,
@@ -50,7 +51,6 @@ from server.exports.portable import (
     export_archive,
     import_archive,
 )
-from server.exports.bids import SESSION_JSON
 from server.trials import chunks
 from server.trials.chunks import read_stored, stored_state
 from server.trials.recording import TrialRecorder
@@ -557,6 +557,9 @@ def test_a_failure_mid_import_leaves_the_target_unchanged(
         import_archive(db=target, key=TARGET_KEY, data_dir=target_dir, archive=bad)
     assert _dump(target) == before
     assert _files(target_dir) == {}  # the recordings copied before the failure are removed
+    assert _chunk_rows(target) == []  # and nothing of them is in the database
+    with target.reader() as s:
+        assert s.execute(select(func.count()).select_from(RecordingStore)).scalar_one() == 0
     assert not (tmp_path / "outside.arrows").exists()
     with target.reader() as s:
         assert audit.verify(session=s, key=TARGET_KEY).ok
@@ -636,6 +639,8 @@ def test_cli_export_and_import_exit_codes_progress_and_user_mapping(
     cap = capsys.readouterr()
     assert "verifying archive" in cap.err and "importing trials 4/4" in cap.err
     assert "copying recordings" in cap.err and "importing audit_log" in cap.err
+    assert "storing recordings" in cap.err
+    assert "4 recordings stored in the database for every station" in cap.out
     assert "mapped to the existing accounts: admin" in cap.out
     assert "set them with: limpact user passwd NAME" in cap.out
     assert main(["audit", "verify", "--data-dir", str(target_dir)]) == 0
@@ -661,10 +666,29 @@ def test_cli_export_and_import_exit_codes_progress_and_user_mapping(
         db.close()
     assert _files(target_dir) == _files(data_dir)
 
-    # a second import is refused: exit 2, one line, nothing changed
-    assert main(["import", str(out), "--data-dir", str(target_dir)]) == 2
+    # the same archive again: nothing imported twice, nothing left to store (exit 0)
+    db = Database.open(target_url)
+    rows, chunks = _dump(db), _chunk_rows(db)
+    assert len({c[0] for c in chunks}) == 4
+    assert main(["import", str(out), "--data-dir", str(target_dir)]) == 0
+    assert "was imported here before: nothing imported again; stored 0 of its 4" in (
+        capsys.readouterr().out
+    )
+    assert _dump(db) == rows and _chunk_rows(db) == chunks
+    # another archive is refused: exit 2, one line, nothing changed
+    one = tmp_path / "one.zip"
+    export_archive(
+        db=api.services.db,
+        key=api.services.audit_key,
+        data_dir=data_dir,
+        out=one,
+        patient_codes=[made["patients"][0]["code"]],
+    )
+    assert main(["import", str(one), "--data-dir", str(target_dir)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("limpact: error: the target installation is not empty")
+    assert _dump(db) == rows and err.count("\n") == 1
+    db.close()
     assert main(["import", str(tmp_path / "nope.zip"), "--data-dir", str(target_dir)]) == 2
     assert "does not exist" in capsys.readouterr().err
 
@@ -732,7 +756,11 @@ def test_an_imported_recording_is_in_the_database_for_every_station(
     db = Database.open(target_url)
     try:
         result = import_archive(
-            db=db, key=TARGET_KEY, data_dir=tmp_path / "station-a", archive=out, progress=seen.append
+            db=db,
+            key=TARGET_KEY,
+            data_dir=tmp_path / "station-a",
+            archive=out,
+            progress=seen.append,
         )
         assert result.recordings == 4
     finally:
@@ -769,3 +797,98 @@ def test_an_imported_recording_is_in_the_database_for_every_station(
         db.close()
     stored = [p for p in seen if p.action == "storing" and p.item == "recordings"]
     assert stored and stored[-1].done == stored[-1].total == sum(map(len, archived.values()))
+
+
+def test_an_import_killed_while_it_stores_recordings_is_finished_by_running_it_again(
+    source: tuple[Api, Path, dict[str, Any]],
+    target: Database,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    api, data_dir, _ = source
+    out = tmp_path / "all.zip"
+    export_archive(db=api.services.db, key=api.services.audit_key, data_dir=data_dir, out=out)
+    archived = _archived_recordings(out)
+    order = list(archived)  # the order the import stores them in
+    # several chunks per recording, several transactions per recording
+    monkeypatch.setattr(chunks, "FILE_CHUNK_BYTES", 4096)
+    monkeypatch.setattr(chunks, "MAX_CHUNKS_PER_COMMIT", 2)
+    size = len(archived[order[1]])
+    assert size > 3 * 4096, size
+    real = chunks.ChunkUploader._store
+    calls = 0
+
+    def killed(self: chunks.ChunkUploader, batch: list[Any]) -> None:
+        nonlocal calls
+        calls += 1
+        if calls == 5:  # the first recording takes three commits, the second's second one dies
+            raise KeyboardInterrupt
+        real(self, batch)
+
+    monkeypatch.setattr(chunks.ChunkUploader, "_store", killed)
+    with pytest.raises(KeyboardInterrupt):
+        import_archive(db=target, key=TARGET_KEY, data_dir=tmp_path / "a", archive=out)
+    monkeypatch.setattr(chunks.ChunkUploader, "_store", real)
+    rows = _dump(target)
+    assert len(rows["trials"]) == 4  # the import's rows were committed before the chunks
+    with target.reader() as s:
+        assert [stored_state(s, t) for t in order] == [
+            (stored_state(s, order[0])[0], len(archived[order[0]]), True),
+            (2, 2 * 4096, False),  # cut short: not complete, so no station reads it
+            (0, 0, False),
+            (0, 0, False),
+        ]
+    with _station(tmp_path / "b", target.engine.url.render_as_string(False)) as b:
+        r = b.client.get(f"/api/v1/trials/{order[1]}/signals", headers=b.as_role("viewer"))
+        assert r.status_code == 409 and "2 chunk(s), 8192 bytes, so far" in r.text, r.text
+    rows = _dump(target)  # with B's viewer
+
+    # run again, at another station (its data directory has not the files: from the archive)
+    seen: list[Progress] = []
+    other = tmp_path / "b"
+    again = import_archive(
+        db=target, key=TARGET_KEY, data_dir=other, archive=out, progress=seen.append
+    )
+    assert again.resumed and again.recordings_stored == 3 and again.recordings == 4
+    assert _dump(target) == rows  # nothing imported twice
+    assert [p.name for p in other.iterdir() if p.name.startswith(".import-")] == []
+    assert seen[-1] == Progress("storing", "recordings", again.recording_bytes,
+                                again.recording_bytes, "bytes")  # fmt: skip
+    stored = _chunk_rows(target)
+    with target.reader() as s:
+        for tid, blob in archived.items():
+            mine = [c for c in stored if c[0] == tid]
+            assert [c[1] for c in mine] == list(range(len(mine)))  # no gap, no duplicate
+            assert [c[2] for c in mine] == [sum(c[3] for c in mine[:k]) for k in range(len(mine))]
+            assert sum(c[3] for c in mine) == len(blob)
+            assert read_stored(s, tid, expected_sha256=hashlib.sha256(blob).hexdigest()) == blob
+    # and once more: nothing left to do, nothing changed
+    third = import_archive(db=target, key=TARGET_KEY, data_dir=tmp_path / "a", archive=out)
+    assert third.resumed and third.recordings_stored == 0
+    assert _chunk_rows(target) == stored and _dump(target) == rows
+
+
+def test_a_file_left_by_a_killed_import_is_kept_when_it_is_the_archives(
+    source: tuple[Api, Path, dict[str, Any]], target: Database, tmp_path: Path
+) -> None:
+    """A kill before the import's commit rolls its rows back but leaves the files it copied:
+    one with exactly the archive's bytes does not stop the next run; any other file does."""
+    api, data_dir, made = source
+    out = tmp_path / "all.zip"
+    export_archive(db=api.services.db, key=api.services.audit_key, data_dir=data_dir, out=out)
+    target_dir = tmp_path / "t"
+    (tid, (_, rel)), (tid2, (_, rel2)) = list(made["trials"].items())[:2]
+    for r in (rel, rel2):
+        (target_dir / r).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(data_dir / r, target_dir / r)
+    damaged = bytearray((target_dir / rel2).read_bytes())
+    damaged[-10] ^= 0xFF
+    (target_dir / rel2).write_bytes(bytes(damaged))
+    with pytest.raises(PortableError, match=f"exists already \\(recording of trial {tid2}\\)"):
+        import_archive(db=target, key=TARGET_KEY, data_dir=target_dir, archive=out)
+    (target_dir / rel2).unlink()
+    result = import_archive(db=target, key=TARGET_KEY, data_dir=target_dir, archive=out)
+    assert result.recordings == 4 and result.recordings_stored == 4
+    assert _files(target_dir) == _files(data_dir)
+    with target.reader() as s:
+        assert stored_state(s, tid)[2]
