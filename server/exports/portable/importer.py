@@ -571,7 +571,8 @@ def _store_one(
             complete = store_file(db, trial_id, source, want)
         except ValueError as exc:
             raise PortableError(
-                f"the recording of trial {trial_id} is not stored in the database: {exc}"
+                f"the recording of trial {trial_id} is not stored in the database: {exc}; "
+                "the imported rows and files are in (this station reads the file)"
             ) from None
         except SQLAlchemyError as exc:
             orig = getattr(exc, "orig", None) or exc
