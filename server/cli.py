@@ -32,7 +32,9 @@ traceback). ``serve`` prints one line on stdout once the console is ready (the r
 broken, its tail was cut or rewritten behind an anchor, or an anchor line does not verify; with
 no anchor it warns on stderr (exit 0, or 1 with ``--require-anchor``).
 ``export`` and ``import`` print their progress on stderr and the result on stdout; a refused
-or failed one exits 2 with one line saying why (an import then has changed nothing).
+or failed one exits 2 with one line saying why (an import refused before its commit has
+changed nothing; one cut short while it stores the recordings in the database is finished by
+running it again: docs/export.md).
 """
 
 from __future__ import annotations
