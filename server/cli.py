@@ -32,7 +32,9 @@ traceback). ``serve`` prints one line on stdout once the console is ready (the r
 broken, its tail was cut or rewritten behind an anchor, or an anchor line does not verify; with
 no anchor it warns on stderr (exit 0, or 1 with ``--require-anchor``).
 ``export`` and ``import`` print their progress on stderr and the result on stdout; a refused
-or failed one exits 2 with one line saying why (an import then has changed nothing).
+or failed one exits 2 with one line saying why (an import refused before its commit has
+changed nothing; one cut short while it stores the recordings in the database is finished by
+running it again: docs/export.md).
 """
 
 from __future__ import annotations
@@ -659,9 +661,17 @@ def _import(args: argparse.Namespace) -> int:
         )
     finally:
         db.close()
+    if result.resumed:
+        print(
+            f"{args.archive} (sha256 {result.archive_sha256}) was imported here before: "
+            f"nothing imported again; stored {result.recordings_stored} of its "
+            f"{result.recordings} recordings in the database (the others were there)"
+        )
+        return 0
     print(
         f"imported {_counts(result.counts)}, {result.recordings} recordings from "
-        f"{args.archive} (sha256 {result.archive_sha256})"
+        f"{args.archive} (sha256 {result.archive_sha256}); {result.recordings_stored} "
+        "recordings stored in the database for every station"
     )
     if result.users_mapped:
         print(f"mapped to the existing accounts: {', '.join(result.users_mapped)}")

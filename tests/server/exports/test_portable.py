@@ -8,6 +8,7 @@ after a round trip, and every refusal is checked to leave the target as it was.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -21,14 +22,27 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sqlalchemy import select
+from fastapi.testclient import TestClient
+from pydantic import SecretStr
+from sqlalchemy import func, select
 
 from controller.control.station import CHANNELS
+from server.app import create_app
 from server.core.security import Passwords
 from server.db.engine import Database
-from server.db.models import AuditEntry, Base, Protocol, Trial, User, utcnow
+from server.db.models import (
+    AuditEntry,
+    Base,
+    Protocol,
+    RecordingChunk,
+    RecordingStore,
+    Trial,
+    User,
+    utcnow,
+)
 from server.domain import audit
 from server.domain.checklists import DON_TEMPLATE
+from server.exports.bids import SESSION_JSON
 from server.exports.portable import (
     IMPORTED_PASSWORD_HASH,
     TABLES,
@@ -37,6 +51,8 @@ from server.exports.portable import (
     export_archive,
     import_archive,
 )
+from server.trials import chunks
+from server.trials.chunks import read_stored, stored_state
 from server.trials.recording import TrialRecorder
 from tests.server.conftest import (
     FIT,
@@ -44,11 +60,13 @@ from tests.server.conftest import (
     Api,
     _empty_postgres,
     drop_postgres_database,
+    make_settings,
     new_postgres_database,
 )
 
 NAMES = [n for n, _ in CHANNELS]
-TARGET_KEY = audit.audit_key("target-installation-secret-" + "x" * 20)
+TARGET_SECRET = "target-installation-secret-" + "x" * 20
+TARGET_KEY = audit.audit_key(TARGET_SECRET)
 
 
 # -- fixtures ------------------------------------------------------------------------------------
@@ -539,6 +557,9 @@ def test_a_failure_mid_import_leaves_the_target_unchanged(
         import_archive(db=target, key=TARGET_KEY, data_dir=target_dir, archive=bad)
     assert _dump(target) == before
     assert _files(target_dir) == {}  # the recordings copied before the failure are removed
+    assert _chunk_rows(target) == []  # and nothing of them is in the database
+    with target.reader() as s:
+        assert s.execute(select(func.count()).select_from(RecordingStore)).scalar_one() == 0
     assert not (tmp_path / "outside.arrows").exists()
     with target.reader() as s:
         assert audit.verify(session=s, key=TARGET_KEY).ok
@@ -618,6 +639,8 @@ def test_cli_export_and_import_exit_codes_progress_and_user_mapping(
     cap = capsys.readouterr()
     assert "verifying archive" in cap.err and "importing trials 4/4" in cap.err
     assert "copying recordings" in cap.err and "importing audit_log" in cap.err
+    assert "storing recordings" in cap.err
+    assert "4 recordings stored in the database for every station" in cap.out
     assert "mapped to the existing accounts: admin" in cap.out
     assert "set them with: limpact user passwd NAME" in cap.out
     assert main(["audit", "verify", "--data-dir", str(target_dir)]) == 0
@@ -643,10 +666,29 @@ def test_cli_export_and_import_exit_codes_progress_and_user_mapping(
         db.close()
     assert _files(target_dir) == _files(data_dir)
 
-    # a second import is refused: exit 2, one line, nothing changed
-    assert main(["import", str(out), "--data-dir", str(target_dir)]) == 2
+    # the same archive again: nothing imported twice, nothing left to store (exit 0)
+    db = Database.open(target_url)
+    rows, chunks = _dump(db), _chunk_rows(db)
+    assert len({c[0] for c in chunks}) == 4
+    assert main(["import", str(out), "--data-dir", str(target_dir)]) == 0
+    assert "was imported here before: nothing imported again; stored 0 of its 4" in (
+        capsys.readouterr().out
+    )
+    assert _dump(db) == rows and _chunk_rows(db) == chunks
+    # another archive is refused: exit 2, one line, nothing changed
+    one = tmp_path / "one.zip"
+    export_archive(
+        db=api.services.db,
+        key=api.services.audit_key,
+        data_dir=data_dir,
+        out=one,
+        patient_codes=[made["patients"][0]["code"]],
+    )
+    assert main(["import", str(one), "--data-dir", str(target_dir)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("limpact: error: the target installation is not empty")
+    assert _dump(db) == rows and err.count("\n") == 1
+    db.close()
     assert main(["import", str(tmp_path / "nope.zip"), "--data-dir", str(target_dir)]) == 2
     assert "does not exist" in capsys.readouterr().err
 
@@ -662,3 +704,191 @@ def test_the_package_re_exports_each_direction() -> None:
         for name in module.__all__:
             assert getattr(portable, name) is getattr(module, name)
     assert set(portable.__all__) == {*manifest.__all__, *export.__all__, *importer.__all__}
+
+
+# -- issue 16: an imported installation's recordings, for every station -------------------------
+
+
+def _archived_recordings(archive: Path) -> dict[str, bytes]:
+    """trial id -> the recording's bytes, as the archive holds them."""
+    with zipfile.ZipFile(archive) as zf:
+        manifest = json.loads(zf.read("manifest.json"))
+        return {r["trial_id"]: zf.read(r["member"]) for r in manifest["recordings"]}
+
+
+def _chunk_rows(db: Database) -> list[tuple[str, int, int, int]]:
+    """(trial, seq, byte offset, bytes) of every stored chunk."""
+    with db.reader() as s:
+        rows = s.execute(
+            select(
+                RecordingChunk.trial_id,
+                RecordingChunk.seq,
+                RecordingChunk.byte_offset,
+                func.length(RecordingChunk.payload),
+            ).order_by(RecordingChunk.trial_id, RecordingChunk.seq)
+        ).all()
+    return [(t, int(q), int(o), int(n)) for t, q, o, n in rows]
+
+
+@contextlib.contextmanager
+def _station(data_dir: Path, url: str) -> Iterator[Api]:
+    """Another station of the target installation: its own data directory, the same database
+    and installation key (no monitor: no catch-up of local files at its start)."""
+    settings = make_settings(data_dir, url, secret_key=SecretStr(TARGET_SECRET))
+    app = create_app(settings, monitor=False, migrate=False)
+    with TestClient(app) as client:
+        yield Api(client=client, services=app.state.services)
+    app.state.services.db.close()
+
+
+def test_an_imported_recording_is_in_the_database_for_every_station(
+    source: tuple[Api, Path, dict[str, Any]], target_url: str, tmp_path: Path
+) -> None:
+    """Imported at station A, read at station B (same database, a data directory without the
+    files): the results' signals, the session export and B's own portable export have the
+    recordings with the archive's bytes. On SQLite (one station) the chunks are there too."""
+    api, data_dir, made = source
+    out = tmp_path / "all.zip"
+    export_archive(db=api.services.db, key=api.services.audit_key, data_dir=data_dir, out=out)
+    archived = _archived_recordings(out)
+    assert set(archived) == set(made["trials"]) and len(archived) == 4
+    seen: list[Progress] = []
+    db = Database.open(target_url)
+    try:
+        result = import_archive(
+            db=db,
+            key=TARGET_KEY,
+            data_dir=tmp_path / "station-a",
+            archive=out,
+            progress=seen.append,
+        )
+        assert result.recordings == 4
+    finally:
+        db.close()
+
+    station_b = tmp_path / "station-b"
+    with _station(station_b, target_url) as b:
+        headers = b.as_role("clinician")
+        for tid in archived:
+            r = b.client.get(f"/api/v1/trials/{tid}/signals", headers=headers)
+            assert r.status_code == 200, r.text
+        for sid in made["sessions"]:
+            r = b.client.post(f"/api/v1/sessions/{sid}/export", json={}, headers=headers)
+            assert r.status_code == 200, r.text
+            with zipfile.ZipFile(io.BytesIO(r.content)) as zf:
+                listed = json.loads(zf.read(SESSION_JSON))["trials"]
+            assert len(listed) == 2
+            for t in listed:
+                assert t["recording_source"] == "database", t
+                want = hashlib.sha256(archived[t["trial_id"]]).hexdigest()
+                assert t["recording_sha256"] == want and t["recording_sha256_verified"], t
+        again = tmp_path / "from-b.zip"
+        export_archive(db=b.services.db, key=TARGET_KEY, data_dir=station_b, out=again)
+        assert _archived_recordings(again) == archived
+    assert not (station_b / "recordings").exists()  # B read them all from the database
+    db = Database.open(target_url)
+    try:
+        with db.reader() as s:
+            for tid, blob in archived.items():
+                assert stored_state(s, tid)[1:] == (len(blob), True), tid
+                sha = hashlib.sha256(blob).hexdigest()
+                assert read_stored(s, tid, expected_sha256=sha) == blob
+    finally:
+        db.close()
+    stored = [p for p in seen if p.action == "storing" and p.item == "recordings"]
+    assert stored and stored[-1].done == stored[-1].total == sum(map(len, archived.values()))
+
+
+def test_an_import_killed_while_it_stores_recordings_is_finished_by_running_it_again(
+    source: tuple[Api, Path, dict[str, Any]],
+    target: Database,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    api, data_dir, _ = source
+    out = tmp_path / "all.zip"
+    export_archive(db=api.services.db, key=api.services.audit_key, data_dir=data_dir, out=out)
+    archived = _archived_recordings(out)
+    order = list(archived)  # the order the import stores them in
+    # several chunks per recording, several transactions per recording
+    monkeypatch.setattr(chunks, "FILE_CHUNK_BYTES", 4096)
+    monkeypatch.setattr(chunks, "MAX_CHUNKS_PER_COMMIT", 2)
+    size = len(archived[order[1]])
+    assert size > 3 * 4096, size
+    real = chunks.ChunkUploader._store
+    calls = 0
+
+    def killed(self: chunks.ChunkUploader, batch: list[Any]) -> None:
+        nonlocal calls
+        calls += 1
+        if calls == 5:  # the first recording takes three commits, the second's second one dies
+            raise KeyboardInterrupt
+        real(self, batch)
+
+    monkeypatch.setattr(chunks.ChunkUploader, "_store", killed)
+    with pytest.raises(KeyboardInterrupt):
+        import_archive(db=target, key=TARGET_KEY, data_dir=tmp_path / "a", archive=out)
+    monkeypatch.setattr(chunks.ChunkUploader, "_store", real)
+    rows = _dump(target)
+    assert len(rows["trials"]) == 4  # the import's rows were committed before the chunks
+    with target.reader() as s:
+        assert [stored_state(s, t) for t in order] == [
+            (stored_state(s, order[0])[0], len(archived[order[0]]), True),
+            (2, 2 * 4096, False),  # cut short: not complete, so no station reads it
+            (0, 0, False),
+            (0, 0, False),
+        ]
+    with _station(tmp_path / "b", target.engine.url.render_as_string(False)) as b:
+        r = b.client.get(f"/api/v1/trials/{order[1]}/signals", headers=b.as_role("viewer"))
+        assert r.status_code == 409 and "2 chunk(s), 8192 bytes, so far" in r.text, r.text
+    rows = _dump(target)  # with B's viewer
+
+    # run again, at another station (its data directory has not the files: from the archive)
+    seen: list[Progress] = []
+    other = tmp_path / "b"
+    again = import_archive(
+        db=target, key=TARGET_KEY, data_dir=other, archive=out, progress=seen.append
+    )
+    assert again.resumed and again.recordings_stored == 3 and again.recordings == 4
+    assert _dump(target) == rows  # nothing imported twice
+    assert [p.name for p in other.iterdir() if p.name.startswith(".import-")] == []
+    assert seen[-1] == Progress("storing", "recordings", again.recording_bytes,
+                                again.recording_bytes, "bytes")  # fmt: skip
+    stored = _chunk_rows(target)
+    with target.reader() as s:
+        for tid, blob in archived.items():
+            mine = [c for c in stored if c[0] == tid]
+            assert [c[1] for c in mine] == list(range(len(mine)))  # no gap, no duplicate
+            assert [c[2] for c in mine] == [sum(c[3] for c in mine[:k]) for k in range(len(mine))]
+            assert sum(c[3] for c in mine) == len(blob)
+            assert read_stored(s, tid, expected_sha256=hashlib.sha256(blob).hexdigest()) == blob
+    # and once more: nothing left to do, nothing changed
+    third = import_archive(db=target, key=TARGET_KEY, data_dir=tmp_path / "a", archive=out)
+    assert third.resumed and third.recordings_stored == 0
+    assert _chunk_rows(target) == stored and _dump(target) == rows
+
+
+def test_a_file_left_by_a_killed_import_is_kept_when_it_is_the_archives(
+    source: tuple[Api, Path, dict[str, Any]], target: Database, tmp_path: Path
+) -> None:
+    """A kill before the import's commit rolls its rows back but leaves the files it copied:
+    one with exactly the archive's bytes does not stop the next run; any other file does."""
+    api, data_dir, made = source
+    out = tmp_path / "all.zip"
+    export_archive(db=api.services.db, key=api.services.audit_key, data_dir=data_dir, out=out)
+    target_dir = tmp_path / "t"
+    (tid, (_, rel)), (tid2, (_, rel2)) = list(made["trials"].items())[:2]
+    for r in (rel, rel2):
+        (target_dir / r).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(data_dir / r, target_dir / r)
+    damaged = bytearray((target_dir / rel2).read_bytes())
+    damaged[-10] ^= 0xFF
+    (target_dir / rel2).write_bytes(bytes(damaged))
+    with pytest.raises(PortableError, match=f"exists already \\(recording of trial {tid2}\\)"):
+        import_archive(db=target, key=TARGET_KEY, data_dir=target_dir, archive=out)
+    (target_dir / rel2).unlink()
+    result = import_archive(db=target, key=TARGET_KEY, data_dir=target_dir, archive=out)
+    assert result.recordings == 4 and result.recordings_stored == 4
+    assert _files(target_dir) == _files(data_dir)
+    with target.reader() as s:
+        assert stored_state(s, tid)[2]
