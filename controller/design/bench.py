@@ -43,10 +43,14 @@ def run_locked(
     *,
     params: HydraulicParams | None = None,
     seed: int = 0,
+    measured_stiffness_nm_per_rad: np.ndarray | None = None,
 ) -> np.ndarray:
     """Run the controlled motors with locked outputs; return the measured torques (n, 4).
 
     ``torque_ref_nm`` is (n,) (same reference on every motor) or (n, 4).
+    ``measured_stiffness_nm_per_rad``: the stiffness the torque measurement multiplies the
+    spring deflection by (None: the plant's own, a calibrated sensor); a plant whose springs
+    differ from what the controller believes passes the believed (nominal) one.
     """
     ref = np.asarray(torque_ref_nm, dtype=float)
     if ref.ndim == 1:
@@ -57,10 +61,17 @@ def run_locked(
     zero = np.zeros(N_JOINTS)
     out = np.empty_like(ref)
     tau_meas = np.zeros(N_JOINTS)
+    believed = (
+        None
+        if measured_stiffness_nm_per_rad is None
+        else np.asarray(measured_stiffness_nm_per_rad, dtype=float) / motors.k_spring
+    )
     for i in range(ref.shape[0]):
         u = loop.update(ref[i], tau_meas)
         tau = motors.step(u, zero, zero)
         tau_meas = sensors.spring_torque(tau, motors.k_spring)
+        if believed is not None:
+            tau_meas = tau_meas * believed
         out[i] = tau_meas
     return out
 

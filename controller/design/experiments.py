@@ -9,6 +9,10 @@ Each returns a plain dict (JSON-ready) with the paper's values alongside ours. E
 produced by the one controller (:class:`~controller.control.tick.Controller`) driving the simulated
 plant
 through the offline runner.
+
+Every experiment takes an optional ``plant`` (:class:`~controller.sim.runner.PlantVariant`): a
+perturbed plant driven by the nominal controller, for :mod:`controller.design.sensitivity`.
+Without it (the default) the results are those of the nominal plant, as before.
 """
 
 from __future__ import annotations
@@ -35,7 +39,8 @@ from controller.device import DT_S, JOINT_NAMES, MAX_TORQUE_NM, N_JOINTS, TRACKI
 from controller.protocols.protocol import MAX_PROTOCOL_VELOCITY_RAD_S
 from controller.protocols.signals import cycloid as cycloid_signal
 from controller.protocols.signals import cycloid_period_for_velocity, prbs
-from controller.sim.runner import RunLog, build_simulation
+from controller.sim.design import sim_design
+from controller.sim.runner import PlantVariant, RunLog, build_simulation
 
 __all__ = [
     "PAPER_TABLE_III",
@@ -100,6 +105,11 @@ def _load(name: str, upper_arm_m: float, forearm_m: float) -> ArmLoad | None:
     raise ValueError(f"load {name!r} is unknown; allowed: none, dummy")
 
 
+def _plant_kwargs(plant: PlantVariant | None) -> dict[str, Any]:
+    """The :func:`build_simulation` arguments of ``plant`` (none for the nominal plant)."""
+    return {} if plant is None else plant.simulation_kwargs()
+
+
 def _settling_time_ms(err: np.ndarray, final: float) -> float | None:
     """Time after which |err - final| stays below the 2 mrad band; None if it never does."""
     outside = np.nonzero(np.abs(err - final) >= SETTLING_BAND_RAD)[0]
@@ -146,6 +156,7 @@ def tracking(
     forearm_m: float = 0.22,
     seed: int = 0,
     keep_traces: bool = False,
+    plant: PlantVariant | None = None,
 ) -> dict[str, Any]:
     """The tracking experiment of Section V-B/C with the metrics of Table V.
 
@@ -160,6 +171,7 @@ def tracking(
         load=arm,
         q0_rad=TRACKING_START_RAD,
         seed=seed,
+        **_plant_kwargs(plant),
     )
     log = sim.run_program(ref_q, ref_qd)
     err = log.ref_q_rad - log.q_rad
@@ -236,12 +248,17 @@ def torque_bandwidth(
     nbits: int = 14,
     repetitions: int = 5,
     seed: int = 0,
+    plant: PlantVariant | None = None,
 ) -> tuple[dict[str, Any], dict[float, FrequencyResponse]]:
     """PRBS torque identification of the controlled motor with its output locked (Fig. 11).
 
     Per amplitude: one period to let transients die out, then ``repetitions`` periods averaged
     into the H1 estimate and coherence; the -3 dB and -90 deg bandwidths (Section V-A) are read
     from the response smoothed over 5 lines.
+
+    With ``plant``, its hydraulics run under the shipped (nominal) design, and the torque is
+    measured as the controller would: the spring deflection times the nominal stiffness. (The
+    link-side fields of ``plant`` do not matter here: the motor's output is locked.)
     """
     if not amplitudes_nm:
         raise ValueError("give at least one amplitude")
@@ -249,13 +266,17 @@ def torque_bandwidth(
         check_range("amplitude", a, 0.0, MAX_TORQUE_NM, "Nm", lo_open=True)
     check_int_range("bits", nbits, 6, 16)
     check_int_range("repetitions", repetitions, 2, 20)
-    design = default_design()
+    design = default_design() if plant is None else sim_design()
+    params = None if plant is None else plant.params
+    believed = None if plant is None else device.SPRING_STIFFNESS_NM_PER_RAD
     n = 2**nbits - 1
     rows = []
     frfs: dict[float, FrequencyResponse] = {}
     for a in amplitudes_nm:
         ref = prbs(nbits, float(a), periods=repetitions + 1)
-        tau = run_locked(ref, design, seed=seed)
+        tau = run_locked(
+            ref, design, seed=seed, params=params, measured_stiffness_nm_per_rad=believed
+        )
         frf = periodic_frf(ref, tau[:, 0], n, DT_S, skip_periods=1)
         frfs[float(a)] = frf
         bw = bandwidths(frf)
@@ -295,7 +316,13 @@ def plot_bandwidth(frfs: dict[float, FrequencyResponse], path: str) -> None:
     figures.save(figures.bandwidth_figure(frfs, PAPER_TABLE_III), path)
 
 
-def gravity(*, upper_arm_m: float = 0.30, forearm_m: float = 0.22, seed: int = 0) -> dict[str, Any]:
+def gravity(
+    *,
+    upper_arm_m: float = 0.30,
+    forearm_m: float = 0.22,
+    seed: int = 0,
+    plant: PlantVariant | None = None,
+) -> dict[str, Any]:
     """Wrist force over the test poses without and with model-based gravity compensation.
 
     The wrist is held (all joints locked) while the controller runs: without compensation it
@@ -314,6 +341,7 @@ def gravity(*, upper_arm_m: float = 0.30, forearm_m: float = 0.22, seed: int = 0
                 q0_rad=q,
                 controller_mass_scale=CONTROLLER_MASS_ERROR,
                 seed=seed,
+                **_plant_kwargs(plant),
             )
             # Powered on, the station is in zero-impedance mode (IDLE): it asks for G_r(q);
             # without compensation that is zero torque.
@@ -346,6 +374,7 @@ def cycloid(
     load: str = "none",
     seed: int = 0,
     keep_traces: bool = False,
+    plant: PlantVariant | None = None,
 ) -> dict[str, Any]:
     """One joint through a cycloid of the given amplitude and peak velocity (the abstract).
 
@@ -370,7 +399,9 @@ def cycloid(
     ref_q[lead : lead + pos.size, j] += pos
     ref_q[lead + pos.size :, j] += amplitude_rad
     ref_qd[lead : lead + pos.size, j] = vel
-    sim = build_simulation(load=_load(load, 0.30, 0.22), q0_rad=start, seed=seed)
+    sim = build_simulation(
+        load=_load(load, 0.30, 0.22), q0_rad=start, seed=seed, **_plant_kwargs(plant)
+    )
     log = sim.run_program(ref_q, ref_qd)
     if sim.station.tripped:
         raise ExperimentTrippedError(sim.station.describe_faults())

@@ -19,7 +19,8 @@ import contextlib
 import gc
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +44,7 @@ from controller.sim.hydraulics import HydraulicParams
 from controller.sim.simulator import SimBackend
 from controller.sim.support import SupportLinkage
 
-__all__ = ["CommandRefusedError", "RunLog", "Simulation", "build_simulation"]
+__all__ = ["CommandRefusedError", "PlantVariant", "RunLog", "Simulation", "build_simulation"]
 
 
 @contextlib.contextmanager
@@ -209,6 +210,40 @@ class Simulation:
         return RunLog(ticks[:done], samples[:done], time.perf_counter() - t0)
 
 
+@dataclass(frozen=True)
+class PlantVariant:
+    """A simulated plant other than the nominal one, driven by the NOMINAL controller.
+
+    What a sensitivity analysis asks ("how much does the prediction depend on this plant
+    parameter") needs the plant changed and the controller not: the torque-loop design stays
+    the shipped one (:func:`~controller.sim.design.sim_design`, identified on the nominal
+    plant) and the controller keeps its nominal spring stiffness and masses.
+
+    ``params``: the hydraulics (None: :class:`HydraulicParams` defaults);
+    ``joint_coulomb_nm`` / ``joint_damping_nm_s_per_rad``: the link-side friction per joint
+    (None: the simulator's constants); ``pressure_max_pa``: the safety layer's pressure trip
+    limit, for a supply raised above the device's limit (None: the device's limit).
+    """
+
+    params: HydraulicParams | None = None
+    joint_coulomb_nm: tuple[float, ...] | None = None
+    joint_damping_nm_s_per_rad: tuple[float, ...] | None = None
+    pressure_max_pa: float | None = None
+
+    def simulation_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`build_simulation` that make this plant."""
+        kwargs: dict[str, Any] = {"params": self.params, "design": sim_design()}
+        if self.joint_coulomb_nm is not None:
+            kwargs["joint_coulomb_nm"] = np.asarray(self.joint_coulomb_nm, dtype=float)
+        if self.joint_damping_nm_s_per_rad is not None:
+            kwargs["joint_damping_nm_s_per_rad"] = np.asarray(
+                self.joint_damping_nm_s_per_rad, dtype=float
+            )
+        if self.pressure_max_pa is not None:
+            kwargs["limits"] = replace(device_limits(), pressure_max_pa=self.pressure_max_pa)
+        return kwargs
+
+
 def build_simulation(
     *,
     upper_arm_m: float = 0.30,
@@ -223,6 +258,8 @@ def build_simulation(
     power_on: bool = True,
     seed: int = 0,
     support_r1_m: float | None = None,
+    joint_coulomb_nm: np.ndarray | None = None,
+    joint_damping_nm_s_per_rad: np.ndarray | None = None,
 ) -> Simulation:
     """A ready simulation: plant with ``load`` attached at ``q0_rad``, station powered on.
 
@@ -235,11 +272,22 @@ def build_simulation(
     controller is not told it and need not be: the lab enters r1 with the fit, but the linkage
     carries the base and puts no torque on the joints, so the gravity model (``load``, the arm
     the lab entered) has nothing to take off for it.
+
+    ``joint_coulomb_nm``, ``joint_damping_nm_s_per_rad``: the plant's link-side friction per
+    joint (None: the simulator's constants); the controller does not know it either way.
     """
     plant_model = ExoModel(upper_arm_m, forearm_m, load=load)
     ctl_model = ExoModel(upper_arm_m, forearm_m, load=load, mass_scale=controller_mass_scale)
     support = None if support_r1_m is None else SupportLinkage(support_r1_m)
-    backend = SimBackend(plant_model, params, q0_rad=q0_rad, seed=seed, support=support)
+    backend = SimBackend(
+        plant_model,
+        params,
+        q0_rad=q0_rad,
+        seed=seed,
+        support=support,
+        joint_coulomb_nm=joint_coulomb_nm,
+        joint_damping_nm_s_per_rad=joint_damping_nm_s_per_rad,
+    )
     if design is None:
         if params is not None:
             raise ValueError(

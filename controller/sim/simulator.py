@@ -111,6 +111,19 @@ def _link_velocity(
         q[j] += qd[j] * dt
 
 
+def _per_joint(name: str, value: np.ndarray | None, default: np.ndarray) -> np.ndarray:
+    """``value`` as four finite values >= 0 (``default`` if None), or a ValueError naming it."""
+    if value is None:
+        return np.array(default, dtype=float)
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (N_JOINTS,) or not bool(np.all(np.isfinite(arr) & (arr >= 0.0))):
+        raise ValueError(
+            f"{name} {np.asarray(value).tolist()!r} is out of range; allowed: {N_JOINTS} finite "
+            "values >= 0, one per joint"
+        )
+    return arr
+
+
 class SimBackend:
     """Simulated exoskeleton plant and sensors.
 
@@ -127,12 +140,17 @@ class SimBackend:
     support : SupportLinkage or None
         The weight-support linkage carrying the base (None: none, as in the paper's table
         experiments with the dummy arm).
+    joint_coulomb_nm, joint_damping_nm_s_per_rad : array_like or None
+        Link-side Coulomb friction (N m) and viscous damping (N m s/rad) per joint; None for
+        :data:`JOINT_COULOMB_NM` and :data:`JOINT_DAMPING_NM_S_PER_RAD` (a sensitivity
+        analysis perturbs them).
 
     Raises
     ------
     ValueError
         If ``support`` would carry a body that moves with the joints (its torque would have to
-        enter the dynamics; :class:`ExoModel`'s base does not move).
+        enter the dynamics; :class:`ExoModel`'s base does not move), or a link friction is not
+        four finite values >= 0.
     """
 
     def __init__(
@@ -144,7 +162,13 @@ class SimBackend:
         seed: int = 0,
         dt_s: float = DT_S,
         support: SupportLinkage | None = None,
+        joint_coulomb_nm: np.ndarray | None = None,
+        joint_damping_nm_s_per_rad: np.ndarray | None = None,
     ) -> None:
+        coulomb = _per_joint("joint_coulomb_nm", joint_coulomb_nm, JOINT_COULOMB_NM)
+        viscous = _per_joint(
+            "joint_damping_nm_s_per_rad", joint_damping_nm_s_per_rad, JOINT_DAMPING_NM_S_PER_RAD
+        )
         if support is not None and not support.acts_on_fixed_base(model):
             raise ValueError(
                 "support linkage on a moving body is not simulated; allowed: a model whose "
@@ -163,8 +187,8 @@ class SimBackend:
         self.estop_pressed = False
         self._stop_lo_l = (ROM_MIN_RAD - END_STOP_MARGIN_RAD).tolist()
         self._stop_hi_l = (ROM_MAX_RAD + END_STOP_MARGIN_RAD).tolist()
-        self._coulomb = JOINT_COULOMB_NM.tolist()
-        self._viscous = JOINT_DAMPING_NM_S_PER_RAD.tolist()
+        self._coulomb = coulomb.tolist()
+        self._viscous = viscous.tolist()
         self._inertia_age = 0
         self._tau = np.zeros(N_JOINTS)
         self._stop_damped_arr = np.zeros(N_JOINTS, dtype=np.bool_)
