@@ -9,6 +9,8 @@ import time it loads the standard library only (the control stack when a command
     limpact sim gravity [--plot FILE.png] [--json]
     limpact sim cycloid --joint N --amplitude 1.3 --max-velocity 6.5 [--plot FILE.png] [--json]
     limpact sim endpoint [--lines 28] [--seed N] [--plot FILE.png] [--json]
+    limpact sim sensitivity [--param NAME ...] [--metric NAME ...] [--delta 0.2] [--plot FILE.png]
+                            [--json]
     limpact controller [--backend sim|daq] [--station NAME] [--config FILE] [--seconds S]
                        [--pacing METHOD] [--spin-us US] [--cpu N] [--no-realtime] [--json]
     limpact doctor [--seconds N] [--json] [--pacing METHOD] [--spin-us US] [--cpu N]
@@ -217,6 +219,27 @@ def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="draw the paths and their fitted lines")
     p.add_argument("--json", action="store_true")
 
+    p = simsub.add_parser(
+        "sensitivity", help="each plant parameter -/+20 %%: the change in every metric"
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        metavar="NAME",
+        help="a plant parameter (repeatable; default all: motor_friction, link_coulomb, ...)",
+    )
+    p.add_argument(
+        "--metric",
+        action="append",
+        metavar="NAME",
+        help="a metric (repeatable; default all: track_q1..4, static_mean, bw3db_1nm, ...)",
+    )
+    p.add_argument(
+        "--delta", type=float, default=0.2, help="relative perturbation, 0 <= delta < 1 (0.2)"
+    )
+    p.add_argument("--plot", metavar="FILE.png", help="tornado plot per metric")
+    p.add_argument("--json", action="store_true")
+
 
 def _run(args: argparse.Namespace) -> int:
     if args.command == "sim":
@@ -267,6 +290,17 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
         r = _run_endpoint(args)
         draw = None
         printer = _print_endpoint
+    elif args.experiment == "sensitivity":
+        from controller.design.sensitivity import sensitivity
+
+        r = sensitivity(
+            args.param,
+            args.metric,
+            delta=args.delta,
+            progress=lambda line: sys.stderr.write(f"limpact sim sensitivity: {line}\n"),
+        )
+        draw = figures.sensitivity_figure
+        printer = _print_sensitivity
     else:
         r = ex.cycloid(
             args.joint, args.amplitude, args.max_velocity, load=args.load, keep_traces=bool(plot)
@@ -282,6 +316,32 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
     else:
         printer(r)
     return 0
+
+
+def _print_sensitivity(r: dict[str, Any]) -> None:
+    pct = round(100.0 * r["delta"])
+    print(
+        f"Sensitivity: each plant parameter x{1 - r['delta']:g} / x{1 + r['delta']:g}, the "
+        "controller nominal; cells: change of the metric in %, "
+        f"-{pct} % / +{pct} % of the parameter"
+    )
+    names = [m["name"] for m in r["metrics"]]
+
+    def cell(row: dict[str, Any], name: str) -> str:
+        lo, hi = row["low"]["change_pct"][name], row["high"]["change_pct"][name]
+        return f"{_signed(lo)}/{_signed(hi)}"
+
+    nominal = [
+        "n/a" if m["nominal"] is None else f"{m['nominal']:.3g} {m['unit']}" for m in r["metrics"]
+    ]
+    rows: list[list[Any]] = [["nominal", *nominal]]
+    rows += [[row["name"], *(cell(row, n) for n in names)] for row in r["parameters"]]
+    print(_table(["parameter", *names], rows))
+    print(f"{r['runs']} runs in {r['wall_time_s']:.0f} s (PRBS {r['prbs']['bits']} bits)")
+
+
+def _signed(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:+.1f}"
 
 
 def _run_endpoint(args: argparse.Namespace) -> dict[str, Any]:
@@ -537,7 +597,8 @@ def _main(args: argparse.Namespace) -> int:
 
 SIM = Command(
     "sim",
-    "experiments on the simulated LIMPACT: tracking, torque-bandwidth, gravity, cycloid, endpoint",
+    "experiments on the simulated LIMPACT: tracking, torque-bandwidth, gravity, cycloid, "
+    "endpoint, sensitivity",
     _add_sim_arguments,
     _main,
 )

@@ -330,7 +330,7 @@ def gravity(
     are off by CONTROLLER_MASS_ERROR. The force is what balances the true gravity torques
     minus the spring torques the motors actually deliver, averaged over 0.2 s after 0.4 s.
     """
-    plant = ExoModel(upper_arm_m, forearm_m)
+    exo = ExoModel(upper_arm_m, forearm_m)
     out: dict[str, Any] = {}
     for label in ("without", "with"):
         forces = []
@@ -349,8 +349,8 @@ def gravity(
             sim.backend.lock(True)
             log = sim.run(600)
             tau = np.mean(log.tau_meas_nm[400:], axis=0)
-            residual = plant.gravity(q) - tau
-            forces.append(wrist_vertical_force(plant, q, residual))
+            residual = exo.gravity(q) - tau
+            forces.append(wrist_vertical_force(exo, q, residual))
         f = np.asarray(forces)
         out[label] = {
             "mean_n": float(f.mean()),

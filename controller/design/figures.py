@@ -12,11 +12,14 @@ paper's figures and tables use; the results stay in SI.
 * :func:`gravity_figure` - the wrist force at every test pose without and with gravity
   compensation, beside the paper's mean and standard deviation (Section V-D);
 * :func:`cycloid_figure` - the abstract's fast cycloid: reference, measured, and the error
-  against the paper's 7 % of the amplitude.
+  against the paper's 7 % of the amplitude;
+* :func:`sensitivity_figure` - tornado plots of ``limpact sim sensitivity``: per metric, the
+  change in % when each plant parameter is scaled down and up, sorted by effect.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,6 +38,7 @@ __all__ = [
     "cycloid_figure",
     "gravity_figure",
     "save",
+    "sensitivity_figure",
     "tracking_figure",
 ]
 
@@ -236,6 +240,75 @@ def cycloid_figure(result: dict[str, Any]) -> Figure:
     )
     axe.legend(loc="upper right", fontsize=8)
     axe.grid(True, alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+#: Bar colours of the low and the high scale in :func:`sensitivity_figure`.
+SENSITIVITY_COLOURS = ("tab:blue", "tab:orange")
+
+
+def sensitivity_figure(result: dict[str, Any]) -> Figure:
+    """One tornado panel per metric of a :func:`controller.design.sensitivity.sensitivity`
+    result: a horizontal bar per parameter from 0 to its change in % at ``1 - delta`` (blue)
+    and at ``1 + delta`` (orange), parameters sorted by their larger effect (largest on top).
+    A change that could not be measured (a tripped run, a nominal of 0) is drawn as no bar and
+    marked "n/a"."""
+    plt = _pyplot()
+    metrics = result["metrics"]
+    rows = result["parameters"]
+    pct = round(100.0 * float(result["delta"]))
+    ncols = 2 if len(metrics) > 1 else 1
+    nrows = math.ceil(len(metrics) / ncols)
+    height = 0.9 + max(1.6, 0.32 * len(rows))
+    fig: Figure
+    fig, axes = plt.subplots(nrows, ncols, figsize=(6.0 * ncols, height * nrows), squeeze=False)
+    for k, metric in enumerate(metrics):
+        ax = axes[k // ncols][k % ncols]
+        name = metric["name"]
+
+        def change(row: dict[str, Any], side: str, name: str = name) -> float | None:
+            v = row[side]["change_pct"][name]
+            return None if v is None else float(v)
+
+        def effect(row: dict[str, Any]) -> float:
+            vals = [abs(v) for v in (change(row, "low"), change(row, "high")) if v is not None]
+            return max(vals, default=0.0)
+
+        ordered = sorted(rows, key=effect)  # smallest first: barh draws bottom up
+        y = np.arange(len(ordered))
+        for side, colour, sign in (("low", SENSITIVITY_COLOURS[0], "-"),
+                                   ("high", SENSITIVITY_COLOURS[1], "+")):  # fmt: skip
+            widths = [change(r, side) for r in ordered]
+            ax.barh(
+                y,
+                [0.0 if w is None else w for w in widths],
+                height=0.7,
+                color=colour,
+                alpha=0.85,
+                label=f"{sign}{pct} %",
+                gid=f"sensitivity-{side}",
+            )
+            for yi, w in zip(y, widths, strict=True):
+                if w is None:
+                    ax.text(0.0, yi, " n/a", va="center", fontsize=7)
+        ax.axvline(0.0, color="black", lw=0.8)
+        ax.set_yticks(y, [r["name"] for r in ordered], fontsize=8)
+        nominal = metric["nominal"]
+        nominal_text = "n/a" if nominal is None else f"{nominal:.3g} {metric['unit']}"
+        ax.set_title(f"{name}: {metric['description']}\n(nominal {nominal_text})", fontsize=9)
+        ax.set_xlabel("change [%]", fontsize=8)
+        ax.tick_params(axis="x", labelsize=8)
+        ax.grid(True, axis="x", alpha=0.3)
+        if k == 0:
+            ax.legend(loc="lower right", fontsize=8)
+    for k in range(len(metrics), nrows * ncols):
+        axes[k // ncols][k % ncols].set_visible(False)
+    fig.suptitle(
+        f"Sensitivity of the predictions: each plant parameter x{1 - result['delta']:g} and "
+        f"x{1 + result['delta']:g}, nominal controller",
+        fontsize=11,
+    )
     fig.tight_layout()
     return fig
 

@@ -60,10 +60,10 @@ from controller.sim.simulator import JOINT_COULOMB_NM, JOINT_DAMPING_NM_S_PER_RA
 
 __all__ = [
     "DEFAULT_DELTA",
+    "EXPERIMENTS",
     "METRICS",
     "PARAMETERS",
     "Metric",
-    "EXPERIMENTS",
     "Parameter",
     "check_names",
     "perturbed_plant",
@@ -87,7 +87,9 @@ class Parameter:
     apply: Callable[[float], PlantVariant]
 
 
-def _hydraulic(**fields: Callable[[HydraulicParams, float], Any]) -> Callable[[float], PlantVariant]:
+def _hydraulic(
+    **fields: Callable[[HydraulicParams, float], Any],
+) -> Callable[[float], PlantVariant]:
     """A scaling of the given HydraulicParams fields (each ``f(nominal_params, scale)``)."""
 
     def apply(scale: float) -> PlantVariant:
