@@ -252,15 +252,16 @@ def sensitivity_figure(result: dict[str, Any]) -> Figure:
     """One tornado panel per metric of a :func:`controller.design.sensitivity.sensitivity`
     result: a horizontal bar per parameter from 0 to its change in % at ``1 - delta`` (blue)
     and at ``1 + delta`` (orange), parameters sorted by their larger effect (largest on top).
-    A change that could not be measured (a tripped run, a nominal of 0) is drawn as no bar and
-    marked "n/a"."""
+    The two bars of a parameter sit side by side (low above high), so both show when they
+    point the same way. A change that could not be measured (a tripped run, a nominal of 0) is
+    drawn as no bar and marked "n/a"."""
     plt = _pyplot()
     metrics = result["metrics"]
     rows = result["parameters"]
     pct = round(100.0 * float(result["delta"]))
     ncols = 2 if len(metrics) > 1 else 1
     nrows = math.ceil(len(metrics) / ncols)
-    height = 0.9 + max(1.6, 0.32 * len(rows))
+    height = 0.9 + max(1.4, 0.27 * len(rows))
     fig: Figure
     fig, axes = plt.subplots(nrows, ncols, figsize=(6.0 * ncols, height * nrows), squeeze=False)
     for k, metric in enumerate(metrics):
@@ -277,21 +278,26 @@ def sensitivity_figure(result: dict[str, Any]) -> Figure:
 
         ordered = sorted(rows, key=effect)  # smallest first: barh draws bottom up
         y = np.arange(len(ordered))
-        for side, colour, sign in (("low", SENSITIVITY_COLOURS[0], "-"),
-                                   ("high", SENSITIVITY_COLOURS[1], "+")):  # fmt: skip
+        sides = (
+            ("low", SENSITIVITY_COLOURS[0], "-", 0.18),
+            ("high", SENSITIVITY_COLOURS[1], "+", -0.18),
+        )
+        for side, colour, sign, offset in sides:
             widths = [change(r, side) for r in ordered]
             ax.barh(
-                y,
+                y + offset,
                 [0.0 if w is None else w for w in widths],
-                height=0.7,
+                height=0.36,
                 color=colour,
-                alpha=0.85,
                 label=f"{sign}{pct} %",
                 gid=f"sensitivity-{side}",
             )
             for yi, w in zip(y, widths, strict=True):
                 if w is None:
-                    ax.text(0.0, yi, " n/a", va="center", fontsize=7)
+                    ax.text(0.0, yi + offset, " n/a", va="center", fontsize=7)
+        # Small effects stay small: the axis spans at least +/-1 %.
+        lo, hi = ax.get_xlim()
+        ax.set_xlim(min(lo, -1.0), max(hi, 1.0))
         ax.axvline(0.0, color="black", lw=0.8)
         ax.set_yticks(y, [r["name"] for r in ordered], fontsize=8)
         nominal = metric["nominal"]
@@ -309,7 +315,7 @@ def sensitivity_figure(result: dict[str, Any]) -> Figure:
         f"x{1 + result['delta']:g}, nominal controller",
         fontsize=11,
     )
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - 0.35 / fig.get_figheight()))
     return fig
 
 

@@ -31,8 +31,10 @@ The metrics (all from short runs: the whole report takes a few minutes):
 * ``track_q1`` .. ``track_q4``: the slow tracking test's maximum tracking error per joint, mrad;
   ``static_mean``: its mean static error over the joints, mrad (Table V);
 * ``bw3db_1nm``, ``bw90_1nm``, ``bw3db_10nm``, ``bw90_10nm``: the locked motor's -3 dB and
-  -90 deg bandwidths at 1 and 10 N m, Hz, from an 11-bit PRBS averaged over 2 periods
-  (Table III uses 14 bits and 5);
+  -90 deg bandwidths at 1 and 10 N m, Hz, from a 13-bit PRBS averaged over 2 periods
+  (Table III uses 14 bits and 5). Shorter is not enough: the 1 N m gain stays within a few dB
+  of 0 dB up to tens of Hz, and with an 11-bit PRBS its noise dips below -3 dB at a few Hz
+  for some plants, so the -3 dB reading jumps from about 55 Hz to 2 Hz;
 * ``gravity_without``: the mean wrist force without gravity compensation, N (Section V-D);
 * ``cycloid_pct``: the abstract's 1.3 rad, 6.5 rad/s cycloid on q4, maximum error in % of the
   amplitude.
@@ -74,7 +76,7 @@ DEFAULT_DELTA = 0.2
 #: The safety layer's pressure trip limit of the device (Pa; SafetyLimits' default).
 _DEVICE_PRESSURE_MAX_PA = 9.0e6
 # The bandwidth test's PRBS: short, to keep the report fast.
-_PRBS_BITS = 11
+_PRBS_BITS = 13
 _PRBS_REPETITIONS = 2
 
 
