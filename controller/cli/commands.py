@@ -297,7 +297,7 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
             args.param,
             args.metric,
             delta=args.delta,
-            progress=lambda line: sys.stderr.write(f"limpact sim sensitivity: {line}\n"),
+            progress=_sensitivity_progress,
         )
         draw = figures.sensitivity_figure
         printer = _print_sensitivity
@@ -316,6 +316,11 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
     else:
         printer(r)
     return 0
+
+
+def _sensitivity_progress(line: str) -> None:
+    sys.stderr.write(f"limpact sim sensitivity: {line}\n")
+    sys.stderr.flush()
 
 
 def _print_sensitivity(r: dict[str, Any]) -> None:
