@@ -226,13 +226,16 @@ def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
         "--param",
         action="append",
         metavar="NAME",
-        help="a plant parameter (repeatable; default all: motor_friction, link_coulomb, ...)",
+        help="a plant parameter (repeatable; default all): motor_friction, link_coulomb, "
+        "link_damping, valve_max_flow, valve_bandwidth, hose_delay, hose_bandwidth, "
+        "chamber_compliance, leakage, spring_stiffness, supply_pressure",
     )
     p.add_argument(
         "--metric",
         action="append",
         metavar="NAME",
-        help="a metric (repeatable; default all: track_q1..4, static_mean, bw3db_1nm, ...)",
+        help="a metric (repeatable; default all): track_q1, track_q2, track_q3, track_q4, "
+        "static_mean, bw3db_1nm, bw90_1nm, bw3db_10nm, bw90_10nm, gravity_without, cycloid_pct",
     )
     p.add_argument(
         "--delta", type=float, default=0.2, help="relative perturbation, 0 <= delta < 1 (0.2)"

@@ -255,6 +255,14 @@ def test_cli_bad_input_is_refused_before_any_run(
     assert out == ""
 
 
+def test_cli_help_names_every_parameter_and_metric(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = _run_cli(["sim", "sensitivity", "--help"], capsys)
+    assert code == 0
+    text = " ".join(out.split())
+    for name in [p.name for p in sens.PARAMETERS] + [m.name for m in sens.METRICS]:
+        assert name in text, name
+
+
 def test_perturbed_plant_refuses_bad_input() -> None:
     with pytest.raises(ValueError, match=r"parameter 'x' is unknown; allowed: motor_friction"):
         sens.perturbed_plant("x", 1.2)
