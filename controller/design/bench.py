@@ -11,17 +11,22 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from controller.control.torque_loop import SmithPredictorDesign, TorqueLoop
-from controller.design.identify import ArxModel, arx_fit
-from controller.design.torque_design import build_design
 from controller.device import DT_S, N_JOINTS
 from controller.protocols.signals import prbs
 from controller.sim.hydraulics import HydraulicMotors, HydraulicParams
 from controller.sim.sensors import SensorModel
+
+if TYPE_CHECKING:
+    from controller.design.identify import ArxModel
+
+# The identification and the design (python-control, scipy) are imported by the functions that
+# use them: running the locked motor with a given design (the torque-bandwidth experiment) does
+# not need them, and importing them takes seconds.
 
 __all__ = [
     "IDENTIFICATION_AMPLITUDES_NM",
@@ -113,6 +118,8 @@ def identify_plant(
     the order of A (the plant is an integrator: a bit held for one tick moves the torque by
     about ``gain * u * dt``). For each amplitude the input delay ``nk`` with the best fit wins.
     """
+    from controller.design.identify import arx_fit
+
     models: dict[float, ArxModel] = {}
     for amp in amplitudes_nm:
         amplitude_v = 0.05 * amp
@@ -143,6 +150,10 @@ def default_design(
     crossover is chosen, so that the predicted output is underestimated and the loop leans on
     the lead-lag rather than on the model.
     """
+    import control
+
+    from controller.design.torque_design import build_design
+
     models = identify_plant(params=params)
     # The 1 Nm data are dominated by friction (lowest coherence, as in the paper's Fig. 12),
     # so the choice is made among the models of 5 Nm and up.

@@ -18,7 +18,7 @@ Without it (the default) the results are those of the nominal plant, as before.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,15 +32,17 @@ from controller.control.model import (
     rescue_dummy_arm,
     wrist_vertical_force,
 )
-from controller.design.bench import default_design, run_locked
-from controller.design.identify import FrequencyResponse, bandwidths, periodic_frf
-from controller.design.torque_design import design_margins
 from controller.device import DT_S, JOINT_NAMES, MAX_TORQUE_NM, N_JOINTS, TRACKING_PERIODS_S
 from controller.protocols.protocol import MAX_PROTOCOL_VELOCITY_RAD_S
 from controller.protocols.signals import cycloid as cycloid_signal
 from controller.protocols.signals import cycloid_period_for_velocity, prbs
 from controller.sim.design import sim_design
 from controller.sim.runner import PlantVariant, RunLog, build_simulation
+
+if TYPE_CHECKING:
+    # The identification and design tools (python-control, scipy) take seconds to import; only
+    # the torque-bandwidth experiment uses them, so the others start their run at once.
+    from controller.design.identify import FrequencyResponse
 
 __all__ = [
     "CALIBRATED_ON",
@@ -286,7 +288,13 @@ def torque_bandwidth(
         check_range("amplitude", a, 0.0, MAX_TORQUE_NM, "Nm", lo_open=True)
     check_int_range("bits", nbits, 6, 16)
     check_int_range("repetitions", repetitions, 2, 20)
-    design = default_design() if plant is None else sim_design()
+    from controller.design.bench import run_locked
+    from controller.design.identify import bandwidths, periodic_frf
+
+    # The identified design is data (controller/sim/torque_loop_design.json, the one
+    # bench.default_design() identifies: tests/controller/test_process.py checks they agree);
+    # nothing is re-identified per command.
+    design = sim_design()
     params = None if plant is None else plant.params
     believed = None if plant is None else device.SPRING_STIFFNESS_NM_PER_RAD
     n = 2**nbits - 1
@@ -313,6 +321,8 @@ def torque_bandwidth(
                 "paper_bandwidth_90deg_hz": paper[1] if paper else None,
             }
         )
+    from controller.design.torque_design import design_margins  # python-control, at the end
+
     margins = design_margins(design)
     result = {
         "amplitudes": rows,

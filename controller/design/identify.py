@@ -14,11 +14,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from controller.checks import check_int_range
+
+if TYPE_CHECKING:
+    import control
 
 __all__ = ["ArxModel", "FrequencyResponse", "arx_fit", "bandwidths", "periodic_frf"]
 
@@ -48,6 +51,8 @@ class ArxModel:
         num[delay : delay + nb] = self.b
         den = np.zeros(order + 1)
         den[: na + 1] = self.a
+        import control  # here: python-control takes seconds to import; the FRFs do not need it
+
         return control.tf(num, den, self.dt_s)
 
 

@@ -32,7 +32,6 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
-import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
 from controller.checks import check_finite, check_int_range, check_positive, check_range
@@ -364,6 +363,8 @@ def prbs(
     p = check_int_range("periods", periods, 1, MAX_SAMPLES)
     N = 2**nb - 1
     _check_samples("prbs", N * m * p)
+    import scipy.signal  # here: importing it takes most of a second, and few callers need it
+
     bits, _ = scipy.signal.max_len_seq(nb)
     one_period = np.where(bits.astype(bool), a, -a).astype(np.float64)
     return np.tile(np.repeat(one_period, m), p)
