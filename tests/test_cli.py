@@ -69,6 +69,18 @@ def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str,
     return code, captured.out, captured.err
 
 
+def assert_refused(code: int, out: str, err: str, must_name: list[str]) -> None:
+    """A refusal of bad input: exit code 2, nothing on stdout, one stderr line (no traceback)
+    that starts with ``limpact: error:`` and names every text of ``must_name``."""
+    assert code == 2, (code, err)
+    assert "Traceback" not in err
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("limpact: error: "), err
+    for text in must_name:
+        assert text in lines[0], f"{text!r} missing from {lines[0]!r}"
+    assert out == ""
+
+
 def _refuse_constant(name: str) -> Any:
     raise ValueError(f"{name} is not valid JSON")
 
@@ -77,16 +89,7 @@ def _refuse_constant(name: str) -> Any:
 def test_bad_input_gives_one_line_and_exit_code_2(
     argv: list[str], must_name: list[str], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, out, err = _run(argv, capsys)
-    assert code == 2
-    assert "Traceback" not in err
-    lines = err.splitlines()
-    assert len(lines) == 1, err
-    line = lines[0]
-    assert line.startswith("limpact: error: ")
-    for text in must_name:
-        assert text in line, f"{text!r} missing from {line!r}"
-    assert out == ""
+    assert_refused(*_run(argv, capsys), must_name)
 
 
 @pytest.mark.parametrize(
@@ -272,13 +275,7 @@ def test_a_commands_help_shows_its_options_and_imports_only_its_package(
 def test_an_unknown_command_or_a_bad_argument_is_one_line_and_exit_code_2(
     argv: list[str], must_name: list[str], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, out, err = _run(argv, capsys)
-    assert code == 2
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("limpact: error: "), err
-    for text in must_name:
-        assert text in lines[0], f"{text!r} missing from {lines[0]!r}"
-    assert out == ""
+    assert_refused(*_run(argv, capsys), must_name)
 
 
 def test_the_controller_command_imports_no_web_framework_and_no_database() -> None:

@@ -19,6 +19,7 @@ from controller.control.model import ExoModel
 from controller.design import endpoint as ep
 from controller.device import ENCODER_RAD_PER_PULSE, ROM_MAX_RAD, ROM_MIN_RAD
 from tests.test_cli import _run as _run_cli
+from tests.test_cli import assert_refused
 
 LINES = 2  # closed-loop lines per run in these tests (about 1.3 s each)
 
@@ -253,12 +254,4 @@ def test_cli_table_and_plot(capsys: pytest.CaptureFixture[str], tmp_path: Path) 
 def test_cli_bad_input_gives_one_line_and_exit_code_2(
     argv: list[str], must_name: list[str], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, out, err = _run_cli(["sim", "endpoint", *argv], capsys)
-    assert code == 2
-    assert "Traceback" not in err
-    lines = err.splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("limpact: error: ")
-    for text in must_name:
-        assert text in lines[0], f"{text!r} missing from {lines[0]!r}"
-    assert out == ""
+    assert_refused(*_run_cli(["sim", "endpoint", *argv], capsys), must_name)

@@ -18,6 +18,7 @@ from controller.design import experiments as ex
 from controller.design import figures
 from controller.design.identify import FrequencyResponse
 from tests.test_cli import _run as _run_cli
+from tests.test_cli import assert_refused
 
 matplotlib.use("Agg")
 
@@ -198,13 +199,7 @@ def test_cli_bad_plot_name_is_refused_before_the_run(
 
     for name in ("tracking", "torque_bandwidth", "gravity", "cycloid"):
         monkeypatch.setattr(ex, name, never)
-    code, out, err = _run_cli(["sim", experiment, "--plot", plot], capsys)
-    assert code == 2
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("limpact: error: "), err
-    for text in must_name:
-        assert text in lines[0], f"{text!r} missing from {lines[0]!r}"
-    assert out == ""
+    assert_refused(*_run_cli(["sim", experiment, "--plot", plot], capsys), must_name)
 
 
 def test_the_text_output_says_whether_the_figure_is_a_prediction(

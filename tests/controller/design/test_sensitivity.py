@@ -24,6 +24,7 @@ from controller.sim.hydraulics import HydraulicParams
 from controller.sim.runner import PlantVariant, build_simulation
 from controller.sim.simulator import JOINT_COULOMB_NM, JOINT_DAMPING_NM_S_PER_RAD, SimBackend
 from tests.test_cli import _run as _run_cli
+from tests.test_cli import assert_refused
 
 matplotlib.use("Agg")
 
@@ -244,15 +245,7 @@ def test_cli_bad_input_is_refused_before_any_run(
 
     for name in list(sens.EXPERIMENTS):
         monkeypatch.setitem(sens.EXPERIMENTS, name, no_run)
-    code, out, err = _run_cli(["sim", "sensitivity", *argv], capsys)
-    assert code == 2
-    assert "Traceback" not in err
-    lines = err.splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("limpact: error: ")
-    for text in must_name:
-        assert text in lines[0], f"{text!r} missing from {lines[0]!r}"
-    assert out == ""
+    assert_refused(*_run_cli(["sim", "sensitivity", *argv], capsys), must_name)
 
 
 def test_cli_help_names_every_parameter_and_metric(capsys: pytest.CaptureFixture[str]) -> None:
