@@ -51,6 +51,7 @@ __all__ = [
     "cycloid_shape",
     "fade",
     "hold",
+    "mls_bits",
     "multisine",
     "multisine_lines_hz",
     "prbs",
@@ -322,6 +323,41 @@ def prbs_band_hz(nbits: int, bit_period_s: float = DT_S) -> tuple[float, float]:
     return 1.0 / (N * Ts), 1.0 / (2.0 * Ts)
 
 
+# Feedback taps of a maximal-length shift register per register length (the table scipy uses
+# for ``max_len_seq``; primitive polynomials of degree 2..20).
+_MLS_TAPS: dict[int, tuple[int, ...]] = {
+    2: (1,), 3: (2,), 4: (3,), 5: (3,), 6: (5,), 7: (6,), 8: (7, 6, 1), 9: (5,), 10: (7,),
+    11: (9,), 12: (11, 10, 4), 13: (12, 11, 8), 14: (13, 12, 2), 15: (14,), 16: (15, 13, 4),
+    17: (14,), 18: (11,), 19: (18, 17, 14), 20: (17,),
+}  # fmt: skip
+
+
+def mls_bits(nbits: int) -> NDArray[np.bool_]:
+    """One period (``2^nbits - 1`` bits) of a maximum-length sequence, as booleans.
+
+    The register starts all ones and each new bit is the XOR of the bit ``nbits`` places back
+    and the bits at the register's taps: ``b[i + n] = b[i] ^ b[i + t1] ^ ...``. This is the
+    sequence ``scipy.signal.max_len_seq(nbits)`` returns, computed without importing scipy
+    (which takes most of a second). Exactly ``2^(nbits-1)`` bits of a period are ones.
+
+    Parameters
+    ----------
+    nbits : int
+        Register length, 2..20.
+    """
+    n = _check_nbits(nbits)
+    length = 2**n - 1
+    taps = _MLS_TAPS[n]
+    bits = bytearray(length + n)
+    bits[:n] = b"\x01" * n
+    for i in range(length):
+        b = bits[i]
+        for t in taps:
+            b ^= bits[i + t]
+        bits[i + n] = b
+    return np.frombuffer(bytes(bits[:length]), dtype=np.uint8).astype(bool)
+
+
 def prbs(
     nbits: int,
     amplitude: float,
@@ -332,8 +368,9 @@ def prbs(
 ) -> FloatArray:
     """Maximum-length pseudo-random binary sequence mapped to ``+/- amplitude``.
 
-    One period has ``N = 2^nbits - 1`` bits (``scipy.signal.max_len_seq`` with its default
-    all-ones initial state, so the sequence is deterministic); a 1 bit is ``+amplitude`` and a
+    One period has ``N = 2^nbits - 1`` bits (:func:`mls_bits`: the sequence
+    ``scipy.signal.max_len_seq`` gives with its default all-ones state, so it is deterministic);
+    a 1 bit is ``+amplitude`` and a
     0 bit ``-amplitude``, so the mean is ``amplitude / N``. Each bit is held for
     ``bit_period_s`` (a whole number of samples). ``periods`` whole periods are returned, so
     that Fourier coefficients can be averaged over periods without a window.
@@ -363,10 +400,7 @@ def prbs(
     p = check_int_range("periods", periods, 1, MAX_SAMPLES)
     N = 2**nb - 1
     _check_samples("prbs", N * m * p)
-    import scipy.signal  # here: importing it takes most of a second, and few callers need it
-
-    bits, _ = scipy.signal.max_len_seq(nb)
-    one_period = np.where(bits.astype(bool), a, -a).astype(np.float64)
+    one_period = np.where(mls_bits(nb), a, -a).astype(np.float64)
     return np.tile(np.repeat(one_period, m), p)
 
 

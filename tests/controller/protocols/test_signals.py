@@ -22,6 +22,7 @@ from controller.protocols.signals import (
     cycloid_period_for_velocity,
     fade,
     hold,
+    mls_bits,
     multisine,
     multisine_lines_hz,
     prbs,
@@ -106,6 +107,24 @@ def test_prbs_held_bits_follow_sinc_envelope_on_lines_k_over_n_ts() -> None:
     # The envelope's nulls at multiples of 1/Ts carry no energy.
     nulls = (k > 0) & (k % n_bits == 0)
     assert np.all(spectrum[nulls] < 1e-9 * flattened[0])
+
+
+@pytest.mark.parametrize("nbits", range(2, 21))
+def test_mls_bits_is_scipys_maximum_length_sequence(nbits: int) -> None:
+    import scipy.signal
+
+    expected, _ = scipy.signal.max_len_seq(nbits)
+    bits = mls_bits(nbits)
+    assert bits.dtype == np.bool_
+    np.testing.assert_array_equal(bits, expected.astype(bool))
+    # A maximum-length sequence: one more one than zeros per period.
+    assert int(bits.sum()) == 2 ** (nbits - 1)
+
+
+@pytest.mark.parametrize("nbits", [1, 21, 14.5, True])
+def test_mls_bits_refuses_a_register_length_outside_2_to_20(nbits: Any) -> None:
+    with pytest.raises((ValueError, TypeError), match="nbits"):
+        mls_bits(nbits)
 
 
 def test_prbs_band_of_the_paper() -> None:
