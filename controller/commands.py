@@ -4,8 +4,8 @@
 stores it as an integer, docs/shared-memory.md); :class:`Request` is a transition the safety
 layer is asked for (:meth:`controller.control.safety.SafetyLayer.request`). :data:`REQUEST_OF`
 says which commands are plain safety requests; the others (``SET_MODE``, ``ARM``,
-``SET_LIMITS``, ``LOAD_PROGRAM``) carry a payload the station checks first, and ``FINISH`` is
-asked by the station itself when a program has played to its end.
+``SET_LIMITS``, ``SET_ARM``, ``LOAD_PROGRAM``) carry a payload the station checks first, and
+``FINISH`` is asked by the station itself when a program has played to its end.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ class CommandKind(enum.IntEnum):
     LOAD_PROGRAM = 10
     ESTOP = 11
     RETURN_TO_RANGE = 12
+    SET_ARM = 13
 
 
 class Request(enum.StrEnum):

@@ -34,10 +34,12 @@ from typing import Protocol
 
 import numpy as np
 
+from controller.anthropometry import patient_arm
 from controller.backend import ActuatorCommand, SensorFrame
 from controller.commands import REQUEST_OF, CommandKind, Request
+from controller.control.model import ExoModel
 from controller.control.safety import BlackBox, SafetyInputs, SafetyLayer, SafetyLimits, SafetyState
-from controller.control.tick import Controller, ControllerState, Mode
+from controller.control.tick import MODEL_BLEND_S, Controller, ControllerState, Mode
 from controller.device import DT_S, MAX_TORQUE_NM, N_JOINTS
 
 __all__ = [
@@ -157,9 +159,15 @@ _IDLE_MODES = (Mode.ZERO_IMPEDANCE, Mode.HOLD)
 _POWERED_STATES = frozenset({SafetyState.IDLE, SafetyState.ARMED, SafetyState.RUNNING})
 _PROGRAM_MODES = (Mode.POSITION, Mode.TORQUE)
 _LIMITS_PAYLOAD = 13  # 4 torque limits, power limit, 4 ROM minima, 4 ROM maxima
+_ARM_PAYLOAD = 3  # body mass (kg; 0: no arm), upper-arm and forearm settings (m)
 #: Speed of the reference that ``RETURN_TO_RANGE`` slews into the patient range, rad/s (about
 #: 5.7 deg/s: slow enough to be watched and stopped, fast enough to end in a few seconds).
 RETURN_SPEED_RAD_S = 0.1
+
+
+def _arm_text(arm: tuple[float, float, float] | None, upper_m: float, fore_m: float) -> str:
+    lengths = f"upper arm {upper_m:.3f} m, forearm {fore_m:.3f} m"
+    return f"no arm, {lengths}" if arm is None else f"{arm[0]:g} kg, {lengths}"
 
 
 def _payload_error(kind: CommandKind, payload: np.ndarray, size: int) -> str | None:
@@ -241,6 +249,12 @@ class Station:
         self._rom_lo = np.array(self.safety.limits.rom_min_rad)
         self._rom_hi = np.array(self.safety.limits.rom_max_rad)
         self.returning = False  # the station is slewing the arm into range (RETURN_TO_RANGE)
+        #: The patient's arm the gravity model carries, ``(body_mass_kg, upper_arm_m,
+        #: forearm_m)`` as SET_ARM gave it (None: the exoskeleton alone, as built).
+        self.arm: tuple[float, float, float] | None = None
+        #: Called with the new model after SET_ARM changed it (the simulated backend straps
+        #: the same arm to its plant); None: nobody is told.
+        self.on_model_change: Callable[[ExoModel], None] | None = None
         self._return_target = np.zeros(N_JOINTS)
         self._return_step = np.zeros(N_JOINTS)
         self._return_moving = np.zeros(N_JOINTS, dtype=bool)
@@ -293,6 +307,8 @@ class Station:
             return self._arm(payload, tick)
         if kind == K.SET_LIMITS:
             return self._set_limits(payload)
+        if kind == K.SET_ARM:
+            return self._set_arm(payload)
         if kind == K.LOAD_PROGRAM:
             return False, "LOAD_PROGRAM is not used: write the program, then ARM [program_id, mode]"
         return False, f"command {kind.name} is not handled"
@@ -309,6 +325,12 @@ class Station:
             return False, f"ARM mode {mode_value:g} is not allowed; allowed: {allowed}"
         if self.safety.state != SafetyState.IDLE:
             return False, f"ARM refused in {self.safety.state.name}: power on (IDLE) first"
+        blend_left_s = self.controller.model_blend_left_s
+        if blend_left_s > 0.0:
+            return False, (
+                f"ARM refused: the new arm model is still blending in ({blend_left_s:.2f} s "
+                "left); arm when it is in full use"
+            )
         if self.programs is None:
             return False, "ARM refused: this station has no program buffer"
         try:
@@ -336,6 +358,37 @@ class Station:
         self.program_index = 0
         self._follow_state(tick)
         return True, f"program {int(pid)} armed ({program.n_samples} samples, {mode.name})"
+
+    def _set_arm(self, payload: np.ndarray) -> tuple[bool, str]:
+        err = _payload_error(CommandKind.SET_ARM, payload, _ARM_PAYLOAD)
+        if err:
+            return False, err
+        state = self.safety.state
+        if state not in (SafetyState.OFF, SafetyState.IDLE):
+            return False, f"SET_ARM refused in {state.name}: allowed in OFF or IDLE"
+        mass, upper, fore = (float(x) for x in payload)
+        arm = None if mass == 0.0 else (mass, upper, fore)
+        if arm == self.arm and (arm is not None or self._exo_lengths() == (upper, fore)):
+            return True, f"arm model unchanged ({_arm_text(arm, upper, fore)})"
+        try:
+            load = None if arm is None else patient_arm(mass, upper, fore)
+            model = ExoModel(upper, fore, load=load)
+        except ValueError as exc:
+            return False, f"SET_ARM refused: {exc} (body_mass_kg 0 means no arm)"
+        ctl = self.controller
+        powered = ctl.mode != Mode.OFF
+        ctl.set_model(model)
+        self.arm = arm
+        if self.on_model_change is not None:
+            self.on_model_change(model)
+        text = _arm_text(arm, upper, fore)
+        if powered:
+            return True, f"arm model {text}, blending in over {MODEL_BLEND_S:g} s"
+        return True, f"arm model {text}"
+
+    def _exo_lengths(self) -> tuple[float, float]:
+        m = self.controller.model
+        return (float(m.upper_arm_m), float(m.forearm_m))
 
     def _set_limits(self, payload: np.ndarray) -> tuple[bool, str]:
         err = _payload_error(CommandKind.SET_LIMITS, payload, _LIMITS_PAYLOAD)

@@ -31,7 +31,7 @@ from controller.control.model import ExoModel
 from controller.control.torque_loop import SmithPredictorDesign, TorqueLoop
 from controller.device import DT_S, MAX_TORQUE_NM, N_JOINTS
 
-__all__ = ["TABLE_IV_GAINS", "Controller", "ImpedanceGains", "Mode"]
+__all__ = ["MODEL_BLEND_S", "TABLE_IV_GAINS", "Controller", "ImpedanceGains", "Mode"]
 
 
 class Mode(IntEnum):
@@ -80,6 +80,9 @@ class ImpedanceGains:
 
 # Table IV of the paper.
 TABLE_IV_GAINS = ImpedanceGains((160.0, 160.0, 160.0, 90.0), (5.0, 5.0, 5.0, 1.0))
+
+#: How long a powered controller takes to move its gravity compensation to a new model, s.
+MODEL_BLEND_S = 2.0
 
 
 class ControllerState:
@@ -166,6 +169,35 @@ class Controller:
         self._gravity = pin.computeGeneralizedGravity
         self._pin_model = model.model
         self._pin_data = model.data
+        # A model change while powered is blended in (set_model): the old model's data, and
+        # how many ticks of the blend are left of how many.
+        self._old_pin_model = model.model
+        self._old_pin_data = model.data
+        self._blend_left = 0
+        self._blend_ticks = 0
+        self._g_old = np.zeros(N_JOINTS)
+
+    def set_model(self, model: ExoModel, *, blend_s: float = MODEL_BLEND_S) -> None:
+        """Use ``model`` for the gravity compensation from the next tick on.
+
+        Unpowered (OFF) the change is immediate. Powered, the compensation moves from the old
+        model's torque to the new one's linearly over ``blend_s`` seconds, so that a changed
+        arm model never steps the torque on the patient's arm.
+        """
+        blend_ticks = 0 if self.mode == Mode.OFF else max(0, round(float(blend_s) / self.dt_s))
+        if blend_ticks:
+            self._old_pin_model = self._pin_model
+            self._old_pin_data = self._pin_data
+        self.model = model
+        self._pin_model = model.model
+        self._pin_data = model.data
+        self._blend_ticks = blend_ticks
+        self._blend_left = blend_ticks
+
+    @property
+    def model_blend_left_s(self) -> float:
+        """Time left of a powered model change's blend (0 when the model is in full use), s."""
+        return self._blend_left * self.dt_s
 
     def set_mode(self, mode: Mode) -> None:
         """Change mode; HOLD holds the last measured angle, the torque loop restarts from OFF
@@ -232,6 +264,13 @@ class Controller:
         g = st.gravity_nm
         if self.gravity_compensation:
             g[:] = self._gravity(self._pin_model, self._pin_data, q)
+            if self._blend_left > 0:  # g = g_old + (1 - left / n) (g_new - g_old)
+                g_old = self._g_old
+                g_old[:] = self._gravity(self._old_pin_model, self._old_pin_data, q)
+                self._blend_left -= 1
+                g -= g_old
+                g *= 1.0 - self._blend_left / self._blend_ticks
+                g += g_old
         else:
             g[:] = 0.0
         ref = st.tau_ref_nm

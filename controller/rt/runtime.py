@@ -13,7 +13,8 @@
    :class:`~controller.control.model.ExoModel`, the torque-loop design it is given as data
    (:class:`~controller.control.torque_loop.SmithPredictorDesign`), Table IV gains, and the
    :class:`~controller.control.safety.SafetyLimits` defaults, which the server narrows with
-   ``SET_LIMITS``; its programs come from the link's program buffer;
+   ``SET_LIMITS`` (the patient's arm comes with ``SET_ARM``); its programs come from the
+   link's program buffer;
 4. run tick 0 unpaced (the safety layer sees real sensor values; power on needs one checked
    sample). It is published, but the controller heartbeat starts with the loop, so a client's
    ``controller_alive()`` means that the loop runs.
@@ -428,6 +429,10 @@ class ControllerProcess:
         self._gc_frozen = False
         self._previous_handlers: dict[int, Any] = {}
         station.programs = self._program
+        # A backend that simulates the patient straps on the arm SET_ARM gives the controller.
+        attach = getattr(backend, "attach_arm", None)
+        if callable(attach):
+            station.on_model_change = attach
         self.pacer: Pacer | ExternalClockPacer = self._make_pacer()
 
     @classmethod

@@ -217,6 +217,20 @@ class SimBackend:
         self.motors.load_pressure_pa[:] = g / self.motors.p.displacement_m3_per_rad
         self.tau_spring_nm[:] = g
 
+    def attach_arm(self, model: ExoModel) -> None:
+        """Strap the arm of ``model`` (the controller's new model) to the simulated exoskeleton.
+
+        The plant gets its own copy of the model (the controller's is never shared). Unpowered,
+        the springs settle at once on the new weight, as after the arm was strapped in and
+        hung on the locked motors; powered, the arm's weight comes on at once and the
+        controller's compensation follows at its blend rate.
+        """
+        self.model = ExoModel(model.upper_arm_m, model.forearm_m, load=model.load)
+        self._inertia_age = 0
+        if not self.motors.powered:
+            self.qd[:] = 0.0
+            self._prestress()
+
     @property
     def shoulder_load_n(self) -> float:
         """Static vertical force on the patient's shoulder: the weight of the exoskeleton and

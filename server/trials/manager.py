@@ -92,7 +92,7 @@ from server.trials.disk import (
     is_disk_full,
     recording_bytes_needed,
 )
-from server.trials.dryruns import dry_run_for, trip_text
+from server.trials.dryruns import dry_run_for, fit_body_mass_kg, trip_text
 from server.trials.outcome import (
     PENDING_DIR,
     _outcome,
@@ -100,7 +100,7 @@ from server.trials.outcome import (
     _snapshot,
     _store_outcome,
 )
-from server.trials.runner import TrialResult, TrialRunner, TrialStartError
+from server.trials.runner import NO_ARM, TrialResult, TrialRunner, TrialStartError, arm_payload
 
 if TYPE_CHECKING:  # the services hold the trial manager: a real import would climb a layer
     from server.services import AppServices
@@ -328,7 +328,13 @@ class TrialManager:
                     "the dry-run on the patient's arm predicts a safety trip: "
                     f"{trip_text(report)}; change the protocol (amplitude, joints, start pose)"
                 )
-        # 5. the station's link, and the arm's pose for the program's start
+        # 5. the arm the controller's gravity model carries (the dry-run's), the station's
+        #    link, and the arm's pose for the program's start
+        arm = (
+            NO_ARM
+            if fit_row is None
+            else arm_payload(fit_body_mass_kg(fit_row, patient), fit_result)
+        )
         try:
             client = LinkClient.attach(svc.settings.station)
         except (LinkError, OSError) as exc:
@@ -372,6 +378,7 @@ class TrialManager:
                 recording_sink=ChunkUploader(
                     self.services.db, trial.id, self.data_dir / trial.recording_path
                 ),
+                arm=arm,
             )
             try:
                 runner.start()

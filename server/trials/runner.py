@@ -4,7 +4,9 @@
 program (:mod:`controller.protocols.protocol`) and the patient's safety limits it
 
 1. checks that the controller is alive and not in a latched fault;
-2. sends the patient's limits (``SET_LIMITS``), writes the program into the station's program
+2. sends the patient's arm (``SET_ARM``: body mass and fitted lengths, so that the controller's
+   gravity compensation carries the arm; powered, it waits the controller's 2 s blend) and
+   limits (``SET_LIMITS``), writes the program into the station's program
    buffer, powers on if needed, arms it (the controller checks the first sample against the
    arm's pose) and starts it; any refusal stops there, says why, and leaves the station in
    IDLE with nothing playing;
@@ -39,18 +41,22 @@ import numpy as np
 
 from controller.commands import CommandKind
 from controller.control.safety import Fault, SafetyLimits, SafetyState
+from controller.control.tick import MODEL_BLEND_S
 from controller.device import DT_S
 from controller.protocols.protocol import CompiledProgram
 from controller.rt.link import Ack, LinkClient
+from controller.rt.runtime import DEFAULT_FOREARM_M, DEFAULT_UPPER_ARM_M
 from server.db.models import TrialStatus
 from server.trials.disk import disk_full_text, is_disk_full
 from server.trials.recording import ChunkSink, RecordingStats, TrialRecorder
 
 __all__ = [
     "FOLLOW_GRACE_S",
+    "NO_ARM",
     "TrialResult",
     "TrialRunner",
     "TrialStartError",
+    "arm_payload",
     "fault_names",
     "limits_payload",
 ]
@@ -69,6 +75,24 @@ Send = Callable[[CommandKind, list[float], float], Ack]
 
 class TrialStartError(RuntimeError):
     """The trial could not start; the message says which step refused and why."""
+
+
+#: SET_ARM's payload for a session without a fit: no arm, the exoskeleton's default lengths.
+NO_ARM = (0.0, DEFAULT_UPPER_ARM_M, DEFAULT_FOREARM_M)
+
+
+def arm_payload(
+    body_mass_kg: float | None, fit_result: dict[str, Any] | None
+) -> tuple[float, float, float]:
+    """SET_ARM's payload for a session: the patient's body mass and the fitted lengths.
+
+    Without a fit (or a body mass) the controller models no arm (:data:`NO_ARM`).
+    """
+    if not fit_result or body_mass_kg is None:
+        return NO_ARM
+    upper = float(fit_result["upper_arm_setting_m"])
+    fore = float(fit_result["forearm_setting_m"])
+    return (float(body_mass_kg), upper, fore)
 
 
 def limits_payload(limits: SafetyLimits) -> list[float]:
@@ -111,7 +135,9 @@ class TrialRunner:
         command_timeout_s: float = 1.0,
         watch: Callable[[], str | None] | None = None,
         recording_sink: ChunkSink | None = None,
+        arm: tuple[float, float, float] = NO_ARM,
     ) -> None:
+        self.arm = arm  # SET_ARM's payload: body mass (kg; 0 = no arm), upper arm, forearm (m)
         self.client = client
         self.recording_sink = recording_sink  # the database copy (server.trials.chunks)
         self.send = send
@@ -169,6 +195,9 @@ class TrialRunner:
         if state in (SafetyState.ARMED, SafetyState.RUNNING):
             raise TrialStartError(f"the station is {state.name}: another trial is under way")
         try:
+            ack = self._command(CommandKind.SET_ARM, list(self.arm))
+            if "blending in" in ack.reason:  # powered: wait until the model is in full use
+                time.sleep(MODEL_BLEND_S + 0.05)
             self._command(CommandKind.SET_LIMITS, limits_payload(self.limits))
             p = self.program
             self.program_id = self.client.write_program(

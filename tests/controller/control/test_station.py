@@ -9,10 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from controller.anthropometry import patient_arm
 from controller.commands import CommandKind
+from controller.control.model import ExoModel
 from controller.control.safety import Fault, SafetyState
 from controller.control.station import CHANNEL_INDEX, CHANNELS, LocalProgram, channel_slice
-from controller.control.tick import Mode
+from controller.control.tick import MODEL_BLEND_S, Mode
 from controller.device import DT_S, MAX_TORQUE_NM, N_JOINTS, ROM_MAX_RAD, ROM_MIN_RAD
 from controller.sim.runner import CommandRefusedError, build_simulation
 
@@ -129,6 +131,10 @@ BAD_COMMANDS = [
     (CommandKind.ARM, [99.0, 3.0], "program 99 is not loaded"),
     (CommandKind.POWER_ON, [1.0], "needs 0 payload values"),
     (CommandKind.SET_LIMITS, [20.0] * 12, "needs 13 payload values"),
+    (CommandKind.SET_ARM, [75.0, 0.30], "SET_ARM needs 3 payload values"),
+    (CommandKind.SET_ARM, [math.nan, 0.30, 0.25], "payload[0] is nan"),
+    (CommandKind.SET_ARM, [5.0, 0.30, 0.25], "body_mass_kg 5"),
+    (CommandKind.SET_ARM, [75.0, 0.40, 0.25], "0.4"),
     (CommandKind.LOAD_PROGRAM, [], "LOAD_PROGRAM is not used"),
     (99, [], "99 is not a valid CommandKind"),
 ]
@@ -172,6 +178,105 @@ def test_set_limits_is_refused_while_running(sim):
     sim.command_or_raise(CommandKind.START)
     ok, reason = sim.station.handle(CommandKind.SET_LIMITS, np.array(_limits_payload()), 5)
     assert not ok and "RUNNING" in reason
+
+
+# ---------------------------------------------------------------------- the patient's arm
+ARM_75 = (75.0, 0.30, 0.25)
+
+
+def _arm_gravity(q: np.ndarray, arm=ARM_75) -> np.ndarray:
+    mass, upper, fore = arm
+    return ExoModel(upper, fore, load=patient_arm(mass, upper, fore)).gravity(q)
+
+
+def test_set_arm_unpowered_gives_the_controller_the_patients_arm_at_once():
+    sim = build_simulation(q0_rad=START, power_on=False)
+    assert sim.station.arm is None and sim.controller.model.load is None
+    ok, reason = sim.station.handle(CommandKind.SET_ARM, np.array(ARM_75), 1)
+    assert ok, reason
+    assert reason == "arm model 75 kg, upper arm 0.300 m, forearm 0.250 m"
+    assert sim.station.arm == ARM_75
+    assert sim.controller.model.load is not None
+    assert sim.controller.model_blend_left_s == 0.0
+    np.testing.assert_allclose(sim.controller.model.gravity(START), _arm_gravity(START))
+    # The same arm again changes nothing; body mass 0 takes the arm off again.
+    model = sim.controller.model
+    ok, reason = sim.station.handle(CommandKind.SET_ARM, np.array(ARM_75), 2)
+    assert ok and "unchanged" in reason and sim.controller.model is model
+    ok, reason = sim.station.handle(CommandKind.SET_ARM, np.array([0.0, 0.30, 0.22]), 3)
+    assert ok and reason.startswith("arm model no arm"), reason
+    assert sim.station.arm is None and sim.controller.model.load is None
+
+
+def test_a_refused_arm_leaves_the_model_in_use():
+    sim = build_simulation(q0_rad=START, power_on=False)
+    sim.command_or_raise(CommandKind.SET_ARM, *ARM_75)
+    model = sim.controller.model
+    for payload, needle in [
+        ([300.0, 0.30, 0.25], "body_mass_kg 300"),
+        ([75.0, 0.30, 0.30], "forearm"),
+        ([-1.0, 0.30, 0.25], "body_mass_kg -1"),
+    ]:
+        ok, reason = sim.station.handle(CommandKind.SET_ARM, np.array(payload), 4)
+        assert not ok and needle in reason and "body_mass_kg 0 means no arm" in reason, reason
+        assert sim.controller.model is model and sim.station.arm == ARM_75
+
+
+def test_set_arm_while_powered_blends_the_compensation_in_and_holds_arm_back():
+    sim = build_simulation(q0_rad=START)
+    sim.station.on_model_change = sim.backend.attach_arm  # the arm is strapped in
+    assert sim.station.safety.state == SafetyState.IDLE
+    sim.run(50)
+    g_exo = sim.controller.model.gravity
+    ok, reason = sim.station.handle(CommandKind.SET_ARM, np.array(ARM_75), sim.tick_index)
+    assert ok and f"blending in over {MODEL_BLEND_S:g} s" in reason, reason
+    sim._programs[1] = hold_program(100)
+    half = round(MODEL_BLEND_S / DT_S / 2)
+    log = sim.run(half)
+    q = log.q_rad[-1]
+    g = log.samples[-1, channel_slice("gravity")]
+    expected = g_exo(q) + 0.5 * (_arm_gravity(q) - g_exo(q))
+    np.testing.assert_allclose(g, expected, atol=1e-6)
+    assert abs(g[1] - g_exo(q)[1]) > 1.0  # the arm is heavy enough for this to show
+    ok, reason = sim.station.handle(CommandKind.ARM, np.array([1.0, 3.0]), sim.tick_index)
+    assert not ok and "still blending in" in reason, reason
+    log = sim.run(half)
+    assert sim.station.safety.state == SafetyState.IDLE, sim.station.safety.describe()
+    q = log.q_rad[-1]
+    np.testing.assert_allclose(
+        log.samples[-1, channel_slice("gravity")], _arm_gravity(q), atol=1e-9
+    )
+    # No tick of the blend stepped the compensation by more than a ramp's share.
+    g_all = np.concatenate([log.samples[:, channel_slice("gravity")]])
+    assert float(np.abs(np.diff(g_all, axis=0)).max()) < 0.05
+    assert sim.controller.model_blend_left_s == 0.0
+    sim._programs[1] = hold_program(100, log.q_rad[-1])
+    sim.command_or_raise(CommandKind.ARM, 1, int(Mode.POSITION))
+
+
+def test_set_arm_is_refused_while_a_program_runs(sim):
+    sim._programs[1] = hold_program(2000)
+    sim.command_or_raise(CommandKind.ARM, 1, int(Mode.POSITION))
+    ok, reason = sim.station.handle(CommandKind.SET_ARM, np.array(ARM_75), 5)
+    assert not ok and reason == "SET_ARM refused in ARMED: allowed in OFF or IDLE"
+    assert sim.station.arm is None
+
+
+def test_the_simulated_plant_carries_the_arm_set_arm_gives():
+    sim = build_simulation(q0_rad=START, power_on=False)
+    sim.station.on_model_change = sim.backend.attach_arm
+    sim.command_or_raise(CommandKind.SET_ARM, *ARM_75)
+    assert sim.backend.model is not sim.controller.model  # a copy, never shared
+    assert sim.backend.model.load == sim.controller.model.load
+    # Unpowered, the locked motors' springs carry the arm's weight where it hangs ...
+    log = sim.run(200)
+    g = _arm_gravity(log.q_rad[-1])
+    np.testing.assert_allclose(log.tau_meas_nm[-200:].mean(axis=0), g, rtol=0.03, atol=0.3)
+    assert abs(g[1]) > 5.0
+    # ... and powering on does not jolt it (the loop starts on the held torque).
+    sim.command_or_raise(CommandKind.POWER_ON)
+    log = sim.run(1000)
+    assert float(np.abs(log.q_rad - log.q_rad[0]).max()) < 0.01
 
 
 @settings(max_examples=60, deadline=None)

@@ -930,6 +930,22 @@ def test_a_stop_request_ends_the_loop_from_another_thread(in_process: Controller
     assert 150 <= report.timing.ticks <= 1000
 
 
+def test_set_arm_straps_the_same_arm_to_the_simulated_plant(in_process: ControllerProcess) -> None:
+    proc = in_process
+    assert proc.backend.model.load is None  # type: ignore[attr-defined]
+    ok, reason = proc.station.handle(CommandKind.SET_ARM, np.array([80.0, 0.31, 0.24]), proc.tick)
+    assert ok, reason
+    plant = proc.backend.model  # type: ignore[attr-defined]
+    ctl = proc.station.controller.model
+    assert plant is not ctl and plant.load == ctl.load and plant.load is not None
+    assert (plant.upper_arm_m, plant.forearm_m) == (0.31, 0.24)
+    for _ in range(300):  # unpowered: the springs carry the arm where it hangs
+        proc._tick_unpaced(beat=True)
+    tau = proc.station.sample[channel_slice("tau_meas")]
+    q = proc.station.sample[channel_slice("q")]
+    np.testing.assert_allclose(tau, ctl.gravity(q), rtol=0.05, atol=0.5)
+
+
 def test_the_tick_keeps_no_new_gc_tracked_objects(in_process: ControllerProcess) -> None:
     proc = in_process
     proc.station.handle(CommandKind.POWER_ON, np.empty(0), proc.tick)

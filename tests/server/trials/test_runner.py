@@ -133,6 +133,51 @@ def test_a_trial_plays_records_every_sample_and_completes(station: Station, tmp_
     assert runner.progress()["percent"] == 100.0
 
 
+def _gravity_now(station: Station) -> tuple[np.ndarray, np.ndarray]:
+    """The newest sample's measured pose and the controller's gravity torque."""
+    _, vals = station.client.newest()
+    names = station.client.channel_names
+    q = np.array([vals[names.index(f"q_q{j}")] for j in range(1, 5)])
+    g = np.array([vals[names.index(f"gravity_q{j}")] for j in range(1, 5)])
+    return q, g
+
+
+def test_the_controller_compensates_the_arm_of_the_session_it_runs(
+    station: Station, tmp_path: Path
+) -> None:
+    from controller.anthropometry import patient_arm
+    from controller.control.model import ExoModel
+
+    def send(kind: CommandKind, payload: list[float], timeout_s: float) -> Ack:
+        ack = station.send(kind, payload, timeout_s)
+        acks.append((kind, ack.reason))
+        return ack
+
+    for n, arm in enumerate([(75.0, 0.30, 0.25), (95.0, 0.32, 0.24)]):
+        acks: list[tuple[CommandKind, str]] = []
+        prog = compile_protocol(
+            Protocol("t", (Block("torque_prbs", joints=(4,), amplitude=1.0, prbs_bits=8),)),
+            SafetyLimits(),
+            current_pose_rad=station.pose(),
+        )
+        path = tmp_path / f"arm{n}.arrows"
+        runner = TrialRunner(station.client, send, prog, SafetyLimits(), path, f"a{n}", arm=arm)
+        t0 = time.monotonic()
+        runner.start()
+        result = runner.wait(30.0)
+        assert result is not None and result.status == "completed", result
+        assert acks[0][0] == CommandKind.SET_ARM
+        assert f"{arm[0]:g} kg, upper arm {arm[1]:.3f} m, forearm {arm[2]:.3f} m" in acks[0][1]
+        if n == 1:  # the second arm came while the station was powered: it was blended in
+            assert "blending in over 2 s" in acks[0][1]
+            assert time.monotonic() - t0 > 2.0
+        q, g = _gravity_now(station)
+        model = ExoModel(arm[1], arm[2], load=patient_arm(*arm))
+        np.testing.assert_allclose(g, model.gravity(q), atol=1e-6)
+        exo_alone = ExoModel(arm[1], arm[2]).gravity(q)
+        assert abs(float(g[1] - exo_alone[1])) > 3.0  # the arm's share of the shoulder torque
+
+
 def test_progress_never_writes_the_sample_the_follower_decides_from(
     station: Station, tmp_path: Path
 ) -> None:
