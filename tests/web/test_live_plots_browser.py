@@ -44,8 +44,15 @@ def test_live_plots_draw_the_stream_and_skip_charts_out_of_view(
     chart = page.get_by_role("img", name="q1 shoulder abduction: angle")
     expect(chart).to_be_visible()
     page.wait_for_function(f"() => ({DRAWS})() > 5", timeout=30_000)
-    # the measured angle is drawn (blue) on the trace layer, and the legend says what is what
-    ink = page.evaluate(TRACE_PIXELS, "q1 shoulder abduction: angle")
+    # the measured angle is drawn (blue) on the trace layer, and the legend says what is what;
+    # the trace grows from the right as the 10 s window fills, so give it a second or two on a
+    # loaded machine (each second of samples is about a tenth of the chart's width)
+    label = "q1 shoulder abduction: angle"
+    deadline = time.monotonic() + 10.0
+    ink = page.evaluate(TRACE_PIXELS, label)
+    while ink["blue"] <= 50 and time.monotonic() < deadline:
+        time.sleep(0.2)
+        ink = page.evaluate(TRACE_PIXELS, label)
     assert ink["blue"] > 50, ink
     expect(plots.get_by_text("measured (deg)").first).to_be_visible()
     expect(plots.get_by_text("reference (N m)").first).to_be_visible()
