@@ -99,7 +99,10 @@ def test_bad_input_gives_one_line_and_exit_code_2(
             ["sim", "cycloid", "--joint", "q4", "--json"],
             {"joint", "max_tracking_error_pct", "peak_measured_velocity_rad_s"},
         ),
-        (["sim", "gravity", "--json"], {"without", "with"}),
+        (
+            ["sim", "gravity", "--model-error-seeds", "2", "--json"],
+            {"without", "with", "with_model_error"},
+        ),
     ],
 )
 def test_json_output_is_valid_json(
@@ -116,6 +119,8 @@ def test_json_output_is_valid_json(
     else:
         assert math.isfinite(data["with"]["mean_n"])
         assert math.isfinite(data["without"]["mean_n"])
+        me = data["with_model_error"]
+        assert me["seeds"] == 2 and len(me["per_seed_pose_n"]) == 2 and me["predicted"] is True
 
 
 def test_text_output_is_not_json(capsys: pytest.CaptureFixture[str]) -> None:

@@ -6,7 +6,7 @@ import time it loads the standard library only (the control stack when a command
 
     limpact sim tracking --profile slow|fast --load none|dummy [--plot FILE.png] [--json]
     limpact sim torque-bandwidth --amplitude 1 --amplitude 5 ... [--bits 14] [--plot FILE.png]
-    limpact sim gravity [--plot FILE.png] [--json]
+    limpact sim gravity [--model-error-seeds N] [--plot FILE.png] [--json]
     limpact sim cycloid --joint N --amplitude 1.3 --max-velocity 6.5 [--plot FILE.png] [--json]
     limpact sim endpoint [--lines 28] [--seed N] [--plot FILE.png] [--json]
     limpact sim sensitivity [--param NAME ...] [--metric NAME ...] [--delta 0.2] [--plot FILE.png]
@@ -130,8 +130,20 @@ def _print_gravity(r: dict[str, Any]) -> None:
         [k, r[k]["mean_n"], r[k]["std_n"], r["paper"][k]["mean_n"], r["paper"][k]["std_n"]]
         for k in ("without", "with")
     ]
+    me = r.get("with_model_error")
+    if me:
+        rows.append(
+            [f"with, seeded model error ({me['seeds']} seeds)", me["mean_n"], me["std_n"],
+             r["paper"]["with"]["mean_n"], r["paper"]["with"]["std_n"]]
+        )  # fmt: skip
     print(_table(["gravity compensation", "mean N", "std N", "paper mean", "paper std"], rows))
     print(f"controller model mass error: {r['controller_mass_error']}")
+    if me:
+        print(
+            f"seeded model error: masses sd {100 * me['mass_sd']:g} %, spring stiffness sd "
+            f"{100 * me['stiffness_sd']:g} % (a prediction: nothing was chosen on it); "
+            f"mean per seed {', '.join(f'{v:.2f}' for v in me['per_seed_mean_n'])} N"
+        )
 
 
 def _print_cycloid(r: dict[str, Any]) -> None:
@@ -202,6 +214,13 @@ def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true")
 
     p = simsub.add_parser("gravity", help="wrist-force test with and without compensation")
+    p.add_argument(
+        "--model-error-seeds",
+        type=int,
+        default=8,
+        metavar="N",
+        help="also run with the seeded model error of seeds 0..N-1 (0-64, default 8; 0: none)",
+    )
     p.add_argument("--plot", metavar="FILE.png", help="the wrist force per pose, with the paper's")
     p.add_argument("--json", action="store_true")
 
@@ -286,7 +305,7 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
         draw = None
         printer = _print_bandwidth
     elif args.experiment == "gravity":
-        r = ex.gravity()
+        r = ex.gravity(model_error_seeds=args.model_error_seeds)
         draw = figures.gravity_figure
         printer = _print_gravity
     elif args.experiment == "endpoint":

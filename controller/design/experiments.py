@@ -18,6 +18,7 @@ Without it (the default) the results are those of the nominal plant, as before.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -46,14 +47,19 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CALIBRATED_ON",
+    "MODEL_ERROR_MASS_SD",
+    "MODEL_ERROR_SEEDS",
+    "MODEL_ERROR_STIFFNESS_SD",
     "PAPER_TABLE_III",
     "PAPER_TABLE_V",
     "TRACKING_AMPLITUDES_RAD",
     "TRACKING_PERIODS_S",
     "TRACKING_START_RAD",
     "ExperimentTrippedError",
+    "ModelError",
     "cycloid",
     "gravity",
+    "model_error",
     "provenance",
     "torque_bandwidth",
     "tracking",
@@ -112,6 +118,45 @@ def provenance(experiment: str) -> dict[str, Any]:
     """``{"predicted": bool, "calibrated_on": str | None}`` for an experiment's result."""
     how = CALIBRATED_ON.get(experiment)
     return {"predicted": how is None, "calibrated_on": how}
+
+
+# The seeded model error of the gravity test: what the lab would get wrong when it enters the
+# controller's model. Set before the first run and not adjusted on its result: each lumped
+# mass of the exoskeleton off by a normal factor of 10 % sd (the issue's +/-10 %), each
+# series spring's stiffness by 5 % sd (a spring's tolerance); both clipped at 3 sd.
+MODEL_ERROR_MASS_SD = 0.10
+MODEL_ERROR_STIFFNESS_SD = 0.05
+MODEL_ERROR_SEEDS = 8
+_MODEL_ERROR_MAX_SEEDS = 64
+
+
+@dataclass(frozen=True)
+class ModelError:
+    """One draw of the controller's model error: mass factor per body, stiffness factor per
+    joint (what the controller believes over the truth)."""
+
+    seed: int
+    mass_scale: dict[str, float]
+    stiffness_scale: tuple[float, float, float, float]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "seed": self.seed,
+            "mass_scale": {k: round(v, 4) for k, v in self.mass_scale.items()},
+            "stiffness_scale": [round(v, 4) for v in self.stiffness_scale],
+        }
+
+
+def model_error(seed: int) -> ModelError:
+    """The model error of ``seed`` (>= 0), the same for the same seed on every machine."""
+    seed = check_int_range("model error seed", seed, 0, 2**31 - 1)
+    rng = np.random.default_rng([seed, 0x5EED])  # apart from the sensor noise's seed
+    mass = {
+        body: float(np.clip(rng.normal(1.0, MODEL_ERROR_MASS_SD), 0.7, 1.3))
+        for body in CONTROLLER_MASS_ERROR
+    }
+    k = np.clip(rng.normal(1.0, MODEL_ERROR_STIFFNESS_SD, N_JOINTS), 0.85, 1.15)
+    return ModelError(seed, mass, (float(k[0]), float(k[1]), float(k[2]), float(k[3])))
 
 
 class ExperimentTrippedError(RuntimeError):
@@ -347,12 +392,46 @@ def plot_bandwidth(frfs: dict[float, FrequencyResponse], path: str) -> None:
     figures.save(figures.bandwidth_figure(frfs, PAPER_TABLE_III), path)
 
 
+def _held_wrist_force(
+    exo: ExoModel,
+    q: np.ndarray,
+    *,
+    compensate: bool,
+    mass_scale: dict[str, float],
+    stiffness_scale: np.ndarray | None,
+    seed: int,
+    plant: PlantVariant | None,
+) -> float:
+    """The vertical wrist force holding the arm locked at ``q`` (see :func:`gravity`), N."""
+    sim = build_simulation(
+        upper_arm_m=exo.upper_arm_m,
+        forearm_m=exo.forearm_m,
+        q0_rad=q,
+        controller_mass_scale=mass_scale,
+        seed=seed,
+        **_plant_kwargs(plant),
+    )
+    # Powered on, the station is in zero-impedance mode (IDLE): it asks for G_r(q); without
+    # compensation that is zero torque.
+    sim.controller.gravity_compensation = compensate
+    if stiffness_scale is not None:  # the stiffness the controller believes, over the truth
+        sim.controller.spring_stiffness *= stiffness_scale
+    sim.backend.lock(True)
+    log = sim.run(600)
+    # What the springs deliver: the controller measures k_believed x deflection.
+    tau = np.mean(log.tau_meas_nm[400:], axis=0)
+    if stiffness_scale is not None:
+        tau = tau / stiffness_scale
+    return wrist_vertical_force(exo, q, exo.gravity(q) - tau)
+
+
 def gravity(
     *,
     upper_arm_m: float = 0.30,
     forearm_m: float = 0.22,
     seed: int = 0,
     plant: PlantVariant | None = None,
+    model_error_seeds: int = MODEL_ERROR_SEEDS,
 ) -> dict[str, Any]:
     """Wrist force over the test poses without and with model-based gravity compensation.
 
@@ -360,33 +439,62 @@ def gravity(
     asks for zero torque, with compensation it runs zero-impedance mode on a model whose masses
     are off by CONTROLLER_MASS_ERROR. The force is what balances the true gravity torques
     minus the spring torques the motors actually deliver, averaged over 0.2 s after 0.4 s.
+
+    ``model_error_seeds`` (0-64): the compensated test is also run with the seeded model error
+    of each seed 0..N-1 (:func:`model_error`: masses and spring stiffnesses), under
+    ``"with_model_error"``; that part is a prediction (nothing was chosen on it).
     """
+    n_seeds = check_int_range("model-error-seeds", model_error_seeds, 0, _MODEL_ERROR_MAX_SEEDS)
     exo = ExoModel(upper_arm_m, forearm_m)
     out: dict[str, Any] = {}
     for label in ("without", "with"):
-        forces = []
-        for q in GRAVITY_TEST_POSES_RAD:
-            sim = build_simulation(
-                upper_arm_m=upper_arm_m,
-                forearm_m=forearm_m,
-                q0_rad=q,
-                controller_mass_scale=CONTROLLER_MASS_ERROR,
+        forces = [
+            _held_wrist_force(
+                exo,
+                q,
+                compensate=label == "with",
+                mass_scale=CONTROLLER_MASS_ERROR,
+                stiffness_scale=None,
                 seed=seed,
-                **_plant_kwargs(plant),
+                plant=plant,
             )
-            # Powered on, the station is in zero-impedance mode (IDLE): it asks for G_r(q);
-            # without compensation that is zero torque.
-            sim.controller.gravity_compensation = label == "with"
-            sim.backend.lock(True)
-            log = sim.run(600)
-            tau = np.mean(log.tau_meas_nm[400:], axis=0)
-            residual = exo.gravity(q) - tau
-            forces.append(wrist_vertical_force(exo, q, residual))
+            for q in GRAVITY_TEST_POSES_RAD
+        ]
         f = np.asarray(forces)
         out[label] = {
             "mean_n": float(f.mean()),
             "std_n": float(f.std(ddof=1)),
             "per_pose_n": f.round(2).tolist(),
+        }
+    if n_seeds:
+        errors = [model_error(k) for k in range(n_seeds)]
+        per_seed = np.array(
+            [
+                [
+                    _held_wrist_force(
+                        exo,
+                        q,
+                        compensate=True,
+                        mass_scale=e.mass_scale,
+                        stiffness_scale=np.asarray(e.stiffness_scale),
+                        seed=seed,
+                        plant=plant,
+                    )
+                    for q in GRAVITY_TEST_POSES_RAD
+                ]
+                for e in errors
+            ]
+        )
+        out["with_model_error"] = {
+            "seeds": n_seeds,
+            "mass_sd": MODEL_ERROR_MASS_SD,
+            "stiffness_sd": MODEL_ERROR_STIFFNESS_SD,
+            "mean_n": float(per_seed.mean()),
+            "std_n": float(per_seed.std(ddof=1)) if per_seed.size > 1 else 0.0,
+            "per_seed_mean_n": per_seed.mean(axis=1).round(2).tolist(),
+            "per_seed_pose_n": per_seed.round(2).tolist(),
+            "errors": [e.as_dict() for e in errors],
+            "predicted": True,
         }
     out["paper"] = {
         "without": {"mean_n": 45.0, "std_n": 6.0},

@@ -158,7 +158,7 @@ def gravity_figure(result: dict[str, Any]) -> Figure:
     with our mean +/- standard deviation, beside the paper's mean +/- standard deviation."""
     plt = _pyplot()
     fig: Figure
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
     for x, label in ((0.0, "without"), (1.0, "with")):
         ours = result[label]
         per_pose = np.asarray(ours["per_pose_n"], dtype=float)
@@ -183,9 +183,30 @@ def gravity_figure(result: dict[str, Any]) -> Figure:
             capsize=5,
             label="paper, mean ± sd" if x == 0.0 else None,
         )
+    ticks, names = [0.0, 1.0], ["without compensation", "with compensation"]
+    me = result.get("with_model_error")
+    if me:
+        x = 2.0
+        values = np.asarray(me["per_seed_pose_n"], dtype=float)
+        for k, row in enumerate(values):  # one column of dots per seed
+            ax.scatter(
+                np.full(row.size, x - 0.3 + 0.36 * k / max(1, len(values) - 1)), row,
+                s=9, color="tab:green", alpha=0.6,
+                label="simulated, per seed and pose" if k == 0 else None,
+            )  # fmt: skip
+        ax.errorbar(
+            x - 0.12 + 0.06, me["mean_n"], yerr=me["std_n"], fmt="o", color="darkgreen",
+            capsize=5, label="seeded model error, mean ± sd",
+        )  # fmt: skip
+        paper = result["paper"]["with"]
+        ax.errorbar(
+            x + 0.16, paper["mean_n"], yerr=paper["std_n"], fmt="s", color="tab:red", capsize=5
+        )
+        ticks.append(x)
+        names.append(f"with, seeded model\nerror ({me['seeds']} seeds)")
     ax.axhline(0.0, color="grey", lw=0.8)
-    ax.set_xticks([0.0, 1.0], ["without compensation", "with compensation"])
-    ax.set_xlim(-0.6, 1.6)
+    ax.set_xticks(ticks, names)
+    ax.set_xlim(-0.6, ticks[-1] + 0.6)
     ax.set_ylabel("vertical force at the wrist [N]")
     err = result.get("controller_mass_error")
     scales = (
@@ -196,8 +217,8 @@ def gravity_figure(result: dict[str, Any]) -> Figure:
     ax.set_title("Gravity test (Section V-D): force holding the wrist", fontsize=11, pad=16)
     if scales:
         ax.text(
-            0.5, 1.01, f"controller's masses: {scales}", transform=ax.transAxes,
-            ha="center", va="bottom", fontsize=7,
+            0.5, 1.01, f"with compensation, the controller's masses: {scales}",
+            transform=ax.transAxes, ha="center", va="bottom", fontsize=7,
         )  # fmt: skip
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(True, axis="y", alpha=0.3)

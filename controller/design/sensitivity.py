@@ -264,7 +264,8 @@ def _measure_bandwidth(plant: PlantVariant, seed: int) -> dict[str, float | None
 
 
 def _measure_gravity(plant: PlantVariant, seed: int) -> dict[str, float | None]:
-    return {"gravity_without": ex.gravity(plant=plant, seed=seed)["without"]["mean_n"]}
+    gravity = ex.gravity(plant=plant, seed=seed, model_error_seeds=0)
+    return {"gravity_without": gravity["without"]["mean_n"]}
 
 
 def _measure_cycloid(plant: PlantVariant, seed: int) -> dict[str, float | None]:

@@ -12,8 +12,10 @@ import json
 import math
 from typing import Any
 
+import numpy as np
 import pytest
 
+from controller.control.model import CONTROLLER_MASS_ERROR, GRAVITY_TEST_POSES_RAD, ExoModel
 from controller.design import experiments as ex
 from controller.device import N_JOINTS
 
@@ -166,6 +168,55 @@ def gravity() -> dict[str, Any]:
 def test_gravity_wrist_force_without_compensation(gravity: dict[str, Any]) -> None:
     r = _strict_json(gravity)
     assert 39.0 <= r["without"]["mean_n"] <= 51.0
+
+
+def test_model_errors_are_seeded_bounded_and_differ_between_seeds() -> None:
+    a, b = ex.model_error(3), ex.model_error(3)
+    assert a == b  # the same seed, the same error, on every machine
+    errors = [ex.model_error(k) for k in range(40)]
+    masses = np.array([list(e.mass_scale.values()) for e in errors])
+    k = np.array([e.stiffness_scale for e in errors])
+    assert list(errors[0].mass_scale) == list(CONTROLLER_MASS_ERROR)
+    assert masses.min() >= 0.7 and masses.max() <= 1.3 and k.min() >= 0.85 and k.max() <= 1.15
+    assert 0.06 < float(masses.std()) < 0.14 and 0.03 < float(k.std()) < 0.07
+    assert len({tuple(m) for m in masses}) == 40
+    with pytest.raises(ValueError, match="model error seed -1"):
+        ex.model_error(-1)
+
+
+def test_a_controller_that_overrates_its_springs_under_compensates_in_proportion() -> None:
+    # It reads 10 % more torque than the springs give, so they give G / 1.1: the wrist carries
+    # 1 - 1 / 1.1 = 9.1 % of what it carries without compensation.
+    exo = ExoModel(0.30, 0.22)
+    q = GRAVITY_TEST_POSES_RAD[0]
+    kw: dict[str, Any] = {"seed": 0, "plant": None, "mass_scale": {}}
+    without = ex._held_wrist_force(exo, q, compensate=False, stiffness_scale=None, **kw)
+    exact = ex._held_wrist_force(exo, q, compensate=True, stiffness_scale=None, **kw)
+    over = ex._held_wrist_force(exo, q, compensate=True, stiffness_scale=np.full(4, 1.1), **kw)
+    assert abs(exact) < 0.5
+    assert over - exact == pytest.approx(without * (1 - 1 / 1.1), rel=0.15)
+
+
+def test_gravity_seeded_model_error_spreads_the_force_it_leaves(gravity: dict[str, Any]) -> None:
+    r = _strict_json(gravity)
+    me = r["with_model_error"]
+    assert me["seeds"] == ex.MODEL_ERROR_SEEDS and me["predicted"] is True
+    values = np.asarray(me["per_seed_pose_n"])
+    assert values.shape == (ex.MODEL_ERROR_SEEDS, len(GRAVITY_TEST_POSES_RAD))
+    assert me["mean_n"] == pytest.approx(values.mean(), abs=0.01)
+    # each seed's error leaves its own force; together far more spread than one fixed error,
+    # and still far less force than without compensation
+    assert len(set(me["per_seed_mean_n"])) == ex.MODEL_ERROR_SEEDS
+    assert me["std_n"] > 5 * r["with"]["std_n"]
+    assert float(np.abs(values).max()) < 0.3 * r["without"]["mean_n"]
+    assert [e["seed"] for e in me["errors"]] == list(range(ex.MODEL_ERROR_SEEDS))
+
+
+def test_gravity_model_error_seeds_are_0_to_64_and_0_leaves_the_part_out() -> None:
+    with pytest.raises(ValueError, match="model-error-seeds 65"):
+        ex.gravity(model_error_seeds=65)
+    r = ex.gravity(model_error_seeds=0)
+    assert "with_model_error" not in r and {"without", "with"} <= set(r)
 
 
 def test_gravity_wrist_force_with_compensation(gravity: dict[str, Any]) -> None:

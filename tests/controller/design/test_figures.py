@@ -117,6 +117,31 @@ def test_gravity_figure_draws_every_pose_and_both_means() -> None:
     bars = [c.lines[0].get_ydata()[0] for c in containers]
     assert sorted(bars) == [1.0, 1.0, 44.0, 45.0]
     assert "upper arm x1.1" in " ".join(t.get_text() for t in ax.texts)
+    assert [t.get_text() for t in ax.get_xticklabels()] == [
+        "without compensation",
+        "with compensation",
+    ]
+
+
+def test_gravity_figure_adds_the_seeded_model_error_per_seed_and_pose() -> None:
+    r = {
+        "without": {"mean_n": 44.0, "std_n": 7.0, "per_pose_n": [40.0, 44.0, 48.0]},
+        "with": {"mean_n": 1.0, "std_n": 0.5, "per_pose_n": [0.5, 1.0, 1.5]},
+        "with_model_error": {
+            "seeds": 2,
+            "mean_n": -0.5,
+            "std_n": 3.0,
+            "per_seed_pose_n": [[2.0, 3.0, 4.0], [-3.0, -4.0, -5.0]],
+        },
+        "paper": {"without": {"mean_n": 45.0, "std_n": 6.0}, "with": {"mean_n": 1.0, "std_n": 8.0}},
+    }
+    (ax,) = figures.gravity_figure(r).axes
+    points = [np.asarray(c.get_offsets(), dtype=float)[:, 1].tolist() for c in ax.collections]
+    assert [2.0, 3.0, 4.0] in points and [-3.0, -4.0, -5.0] in points
+    bars = sorted(c.lines[0].get_ydata()[0] for c in ax.containers)
+    assert bars == [-0.5, 1.0, 1.0, 1.0, 44.0, 45.0]  # ours and the paper's, three columns
+    labels = [t.get_text() for t in ax.get_xticklabels()]
+    assert labels[-1] == "with, seeded model\nerror (2 seeds)"
 
 
 def test_bandwidth_figure_marks_the_papers_bandwidths_in_each_amplitudes_colour() -> None:
@@ -152,7 +177,7 @@ def test_a_figure_without_traces_is_refused_in_words() -> None:
     "argv",
     [
         ["sim", "cycloid", "--joint", "4", "--amplitude", "0.5", "--max-velocity", "2"],
-        ["sim", "gravity"],
+        ["sim", "gravity", "--model-error-seeds", "2"],
         ["sim", "tracking", "--profile", "fast"],
     ],
     ids=["cycloid", "gravity", "tracking"],
@@ -210,6 +235,9 @@ def test_the_text_output_says_whether_the_figure_is_a_prediction(
     )
     assert code == 0, err
     assert out.splitlines()[-1] == "predicted: yes, nothing was calibrated on this experiment"
-    code, out, err = _run_cli(["sim", "gravity"], capsys)
+    code, out, err = _run_cli(["sim", "gravity", "--model-error-seeds", "2"], capsys)
     assert code == 0, err
     assert out.splitlines()[-1] == f"predicted: no, calibrated on it: {ex.CALIBRATED_ON['gravity']}"
+    # the seeded model error's row is a prediction, and says so
+    assert "with, seeded model error (2 seeds)" in out
+    assert "(a prediction: nothing was chosen on it)" in out
