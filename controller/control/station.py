@@ -370,6 +370,12 @@ class Station:
         arm = None if mass == 0.0 else (mass, upper, fore)
         if arm == self.arm and (arm is not None or self._exo_lengths() == (upper, fore)):
             return True, f"arm model unchanged ({_arm_text(arm, upper, fore)})"
+        blend_left_s = self.controller.model_blend_left_s
+        if blend_left_s > 0.0:  # a second change now would step what the first one ramps
+            return False, (
+                f"SET_ARM refused: the last arm model is still blending in ({blend_left_s:.2f} s "
+                "left)"
+            )
         try:
             load = None if arm is None else patient_arm(mass, upper, fore)
             model = ExoModel(upper, fore, load=load)

@@ -240,6 +240,12 @@ def test_set_arm_while_powered_blends_the_compensation_in_and_holds_arm_back():
     assert abs(g[1] - g_exo(q)[1]) > 1.0  # the arm is heavy enough for this to show
     ok, reason = sim.station.handle(CommandKind.ARM, np.array([1.0, 3.0]), sim.tick_index)
     assert not ok and "still blending in" in reason, reason
+    # nor can the arm change again before the blend is over (the same arm is no change)
+    ok, reason = sim.station.handle(CommandKind.SET_ARM, np.array([90.0, 0.30, 0.25]), 1)
+    assert not ok and "the last arm model is still blending in" in reason, reason
+    assert sim.station.arm == ARM_75
+    ok, reason = sim.station.handle(CommandKind.SET_ARM, np.array(ARM_75), sim.tick_index)
+    assert ok and "unchanged" in reason, reason
     log = sim.run(half)
     assert sim.station.safety.state == SafetyState.IDLE, sim.station.safety.describe()
     q = log.q_rad[-1]
