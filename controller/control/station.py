@@ -45,6 +45,7 @@ from controller.device import DT_S, MAX_TORQUE_NM, N_JOINTS
 __all__ = [
     "CHANNELS",
     "CHANNEL_INDEX",
+    "SET_ARM_BLENDING",
     "LocalProgram",
     "ProgramSource",
     "Station",
@@ -160,6 +161,9 @@ _POWERED_STATES = frozenset({SafetyState.IDLE, SafetyState.ARMED, SafetyState.RU
 _PROGRAM_MODES = (Mode.POSITION, Mode.TORQUE)
 _LIMITS_PAYLOAD = 13  # 4 torque limits, power limit, 4 ROM minima, 4 ROM maxima
 _ARM_PAYLOAD = 3  # body mass (kg; 0: no arm), upper-arm and forearm settings (m)
+#: In the reason of a SET_ARM accepted while powered: the new model is blended in over
+#: MODEL_BLEND_S, and ARM waits for it (the trial runner reads this to know it must wait).
+SET_ARM_BLENDING = "blending in over"
 #: Speed of the reference that ``RETURN_TO_RANGE`` slews into the patient range, rad/s (about
 #: 5.7 deg/s: slow enough to be watched and stopped, fast enough to end in a few seconds).
 RETURN_SPEED_RAD_S = 0.1
@@ -389,7 +393,7 @@ class Station:
             self.on_model_change(model)
         text = _arm_text(arm, upper, fore)
         if powered:
-            return True, f"arm model {text}, blending in over {MODEL_BLEND_S:g} s"
+            return True, f"arm model {text}, {SET_ARM_BLENDING} {MODEL_BLEND_S:g} s"
         return True, f"arm model {text}"
 
     def _exo_lengths(self) -> tuple[float, float]:

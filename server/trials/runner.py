@@ -41,6 +41,7 @@ import numpy as np
 
 from controller.commands import CommandKind
 from controller.control.safety import Fault, SafetyLimits, SafetyState
+from controller.control.station import SET_ARM_BLENDING
 from controller.control.tick import MODEL_BLEND_S
 from controller.device import DT_S
 from controller.protocols.protocol import CompiledProgram
@@ -196,7 +197,7 @@ class TrialRunner:
             raise TrialStartError(f"the station is {state.name}: another trial is under way")
         try:
             ack = self._command(CommandKind.SET_ARM, list(self.arm))
-            if "blending in" in ack.reason:  # powered: wait until the model is in full use
+            if SET_ARM_BLENDING in ack.reason:  # powered: wait until the model is in full use
                 time.sleep(MODEL_BLEND_S + 0.05)
             self._command(CommandKind.SET_LIMITS, limits_payload(self.limits))
             p = self.program
