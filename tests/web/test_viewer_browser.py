@@ -64,11 +64,13 @@ def test_the_3d_view_renders_and_follows_the_arm(page: Page, console: Console) -
         30.0,
         "the trial to run",
     )
-    time.sleep(1.5)
-    during_1 = _pixels(frame_el, "live-during-1.png")
-    time.sleep(1.5)
-    during_2 = _pixels(frame_el, "viewer.png")
-    moved = max(_changed_fraction(before, during_1), _changed_fraction(during_1, during_2))
+    # The elbow ramps out and back every 1.67 s and rests at the start pose between ramps:
+    # shots 0.45 s apart cannot all fall in the rests (two 1.5 s apart once did).
+    shots = [before]
+    for k in range(5):
+        time.sleep(0.45)
+        shots.append(_pixels(frame_el, "viewer.png" if k == 4 else f"live-during-{k + 1}.png"))
+    moved = max(_changed_fraction(before, shot) for shot in shots[1:])
     print(f"pixels changed while the arm moves: {moved:.3f}")
     assert moved > 0.005, moved  # the arm (a few % of the image) moved
 
