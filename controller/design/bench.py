@@ -30,16 +30,12 @@ if TYPE_CHECKING:
 
 __all__ = [
     "IDENTIFICATION_AMPLITUDES_NM",
-    "SMITH_DELAY_TICKS",
     "default_design",
     "identify_plant",
     "run_locked",
 ]
 
 IDENTIFICATION_AMPLITUDES_NM = (1.0, 5.0, 10.0, 15.0, 20.0)
-# Estimated dead time of the Smith predictor beyond the one tick that the discrete plant
-# estimate already contains; that tick is the 1 ms hose transport delay (docs/plant.md).
-SMITH_DELAY_TICKS = 0
 
 
 def run_locked(
@@ -49,10 +45,16 @@ def run_locked(
     params: HydraulicParams | None = None,
     seed: int = 0,
     measured_stiffness_nm_per_rad: np.ndarray | None = None,
+    shared_supply: bool = False,
+    supply_log_pa: np.ndarray | None = None,
 ) -> np.ndarray:
     """Run the controlled motors with locked outputs; return the measured torques (n, 4).
 
     ``torque_ref_nm`` is (n,) (same reference on every motor) or (n, 4).
+    ``shared_supply``: the four motors on the device's one pump unit (its pressure sags when
+    they draw more than it delivers) instead of four benches each alone on it (the default, as
+    Fig. 11's bench). ``supply_log_pa``, if given ((n,)), receives the supply pressure of
+    every tick.
     ``measured_stiffness_nm_per_rad``: the stiffness the torque measurement multiplies the
     spring deflection by (None: the plant's own, a calibrated sensor); a plant whose springs
     differ from what the controller believes passes the believed (nominal) one.
@@ -60,7 +62,8 @@ def run_locked(
     ref = np.asarray(torque_ref_nm, dtype=float)
     if ref.ndim == 1:
         ref = np.repeat(ref[:, None], N_JOINTS, axis=1)
-    motors = HydraulicMotors(params)
+    # By default each motor stands for one motor on the bench, alone on the pump unit.
+    motors = HydraulicMotors(params, shared_supply=shared_supply)
     sensors = SensorModel(np.random.default_rng(seed))
     loop = TorqueLoop(design)
     zero = np.zeros(N_JOINTS)
@@ -78,6 +81,8 @@ def run_locked(
         if believed is not None:
             tau_meas = tau_meas * believed
         out[i] = tau_meas
+        if supply_log_pa is not None:
+            supply_log_pa[i] = motors.supply_pressure_pa
     return out
 
 
@@ -86,7 +91,7 @@ def _open_loop_data(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Valve PRBS of ``amplitude_v`` around a weak torque feedback that keeps the spring centred."""
     excitation = prbs(nbits, amplitude_v, periods=3)
-    motors = HydraulicMotors(params)
+    motors = HydraulicMotors(params, shared_supply=False)
     sensors = SensorModel(np.random.default_rng(seed))
     zero = np.zeros(N_JOINTS)
     n = excitation.size
@@ -142,13 +147,17 @@ def _gain_at(model: ArxModel, freq_hz: float) -> float:
 
 @functools.lru_cache(maxsize=4)
 def default_design(
-    params: HydraulicParams | None = None, smith_delay_ticks: int = SMITH_DELAY_TICKS
+    params: HydraulicParams | None = None, smith_delay_ticks: int | None = None
 ) -> SmithPredictorDesign:
     """The torque-loop design used everywhere: identified plant, paper's lead-lag.
 
     As in Section IV-B, of the models identified at 1-20 Nm the one with the lowest gain near
     crossover is chosen, so that the predicted output is underestimated and the loop leans on
     the lead-lag rather than on the model.
+
+    The Smith predictor's dead time is what the identification found: the chosen model's input
+    delay ``nk`` less the one tick its undelayed estimate keeps (the DAQ's output latch and the
+    hose's transport delay give ``nk = 2``, docs/plant.md). ``smith_delay_ticks`` overrides it.
     """
     import control
 
@@ -163,7 +172,7 @@ def default_design(
     where = "default" if params is None else "non-default"
     return build_design(
         plant,
-        delay_ticks=smith_delay_ticks,
+        delay_ticks=chosen.nk - 1 if smith_delay_ticks is None else smith_delay_ticks,
         source=(
             f"identified on the simulated motors ({where} HydraulicParams) by "
             "controller.design.bench.default_design"

@@ -7,6 +7,9 @@ rigid-body simulation.
 
 Signal path per joint
 ---------------------
+0. The DAQ's analog output: the command is limited to +/-10 V, quantised to the 16-bit
+   converter's step, and latched on the next sample clock (one tick later), as the hardware
+   backend runs the cards.
 1. Servo valve: the command (V) is limited to the amplifier's range, passes a small overlap
    dead band, and drives a second-order spool (about 300 Hz bandwidth) that saturates at full
    stroke.
@@ -16,7 +19,12 @@ Signal path per joint
    fluid inertia and the hose compliance. See docs/plant.md for how this reconciles the paper's
    "about 12 ms" delay with the -90 deg crossings of Table III.
 4. Motor chambers: oil compressibility ``Ct * dPL/dt = Q - D * w_m - Cl * PL`` with leakage.
-5. Vane motor and spring: the motor rotor is light compared with everything it drives, so it is
+5. The supply: the four valves draw on one pump (``HydraulicMotors(shared_supply=True)``, the
+   device). Its fixed flow feeds the supply line's compliance; the relief valve caps the
+   pressure at the setting, and the pressure sags while the valves together draw more than
+   the pump delivers. ``shared_supply=False`` gives every valve the full setting (the bench of
+   Fig. 11, one motor at a time).
+6. Vane motor and spring: the motor rotor is light compared with everything it drives, so it is
    treated as massless: it sticks while ``|D * PL - tau_s|`` is below the breakaway friction and
    slides otherwise with Coulomb plus viscous friction. The torsion spring gives
    ``tau_s = K_s * (theta_m - q)``.
@@ -40,7 +48,7 @@ from controller.device import DT_S, N_JOINTS
 
 __all__ = ["HydraulicMotors", "HydraulicParams", "second_order_zoh"]
 
-_ST_SPOOL, _ST_RATE, _ST_HF, _ST_HR, _ST_PL, _ST_TH, _ST_W, _ST_TAU, _ST_QV = range(9)
+_ST_SPOOL, _ST_RATE, _ST_HF, _ST_HR, _ST_PL, _ST_TH, _ST_W, _ST_TAU, _ST_QV, _ST_AO = range(10)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -54,20 +62,35 @@ def _motor_kernel(
     qds: np.ndarray,
     powered: bool,
     ps: float,
+    lim: float,
     coef: np.ndarray,
     ks_arr: np.ndarray,
-) -> None:
+) -> tuple[float, float]:
     """One tick of the four motors in place on ``state`` (rows as STATE_ROWS); the same
-    arithmetic as :meth:`HydraulicMotors._step_python`, compiled."""
+    arithmetic as :meth:`HydraulicMotors._step_python`, compiled.
+
+    ``ps`` is the supply pressure at the valves this tick, ``lim`` the bound of the load
+    pressure (the pump's setting). Returns the flow drawn from the supply (m^3/s) and its
+    derivative with respect to ``ps`` (m^3/(s Pa)), for the supply's update."""
     av00, av01, av10, av11 = coef[0], coef[1], coef[2], coef[3]
     bv0, bv1 = coef[4], coef[5]
     ah00, ah01, ah10, ah11 = coef[6], coef[7], coef[8], coef[9]
     bh0, bh1 = coef[10], coef[11]
     ov, kv, d, ct, cl = coef[12], coef[13], coef[14], coef[15], coef[16]
     f_break, f_coul, f_visc, dt, inv_fs = coef[17], coef[18], coef[19], coef[20], coef[21]
-    lim = max(ps, 1.0)
+    lsb, dac_max, latch = coef[22], coef[23], coef[24] > 0.0
+    draw = 0.0
+    conductance = 0.0
     for j in range(cmds.shape[0]):
-        cmd = cmds[j] * inv_fs if powered else 0.0
+        v = cmds[j]
+        v = dac_max if v > dac_max else (-dac_max if v < -dac_max else v)
+        if lsb > 0.0:
+            v = math.floor(v / lsb + 0.5) * lsb
+        if latch:
+            v, state[_ST_AO, j] = state[_ST_AO, j], v
+        else:
+            state[_ST_AO, j] = v
+        cmd = v * inv_fs if powered else 0.0
         cmd = 1.0 if cmd > 1.0 else (-1.0 if cmd < -1.0 else cmd)
         x = state[_ST_SPOOL, j]
         xr = state[_ST_RATE, j]
@@ -88,7 +111,13 @@ def _motor_kernel(
             drop = ps + pl
         else:
             drop = 0.0
-        q_valve = kv * opening * math.sqrt(drop) if drop > 0.0 else 0.0
+        if drop > 0.0:
+            root = math.sqrt(drop)
+            q_valve = kv * opening * root
+            draw += abs(q_valve)
+            conductance += 0.5 * kv * abs(opening) / root
+        else:
+            q_valve = 0.0
         state[_ST_QV, j] = q_valve
         if dly > 0:
             delayed = delay[di, j]
@@ -125,6 +154,7 @@ def _motor_kernel(
         state[_ST_TH, j] = theta
         state[_ST_W, j] = w
         state[_ST_TAU, j] = tau_s
+    return draw, conductance
 
 
 @dataclass(frozen=True)
@@ -153,6 +183,21 @@ class HydraulicParams:
     spring_stiffness_nm_per_rad: tuple[float, ...] = field(
         default_factory=lambda: tuple(float(k) for k in device.SPRING_STIFFNESS_NM_PER_RAD)
     )
+    # The pump unit that feeds all four valves (Section VI: a 7.5 kW electric motor drives
+    # the pump): a fixed-displacement pump delivering what 85 % of 7.5 kW gives at the 8 MPa
+    # setting, 8.0e-4 m^3/s (48 L/min), at either setting; a relief valve holds the setting.
+    pump_flow_m3_s: float = 0.85 * 7.5e3 / device.SUPPLY_PRESSURE_HIGH_PA
+    # Oil between the pump and the valves (pressure line and manifold, about 1 L at an
+    # effective bulk modulus of 1 GPa); the paper names no accumulator, so there is none.
+    supply_compliance_m3_per_pa: float = 1.0e-12
+    # The DAQ's analog outputs that drive the valve amplifiers (PCI-6229: 16 bits over
+    # +/-10 V): the command is limited to the range and quantised to one step.
+    dac_range_v: float = 10.0
+    dac_lsb_v: float = 20.0 / 65536.0
+    # Hardware-timed single-point output (controller/hw/daq.py): what a tick writes is latched
+    # on the next sample clock, one tick after the inputs it was computed from were sampled.
+    # 0 applies the command at once (the simulator before 2026-12-22).
+    daq_output_delay_ticks: int = 1
 
 
 def second_order_zoh(
@@ -184,17 +229,30 @@ class HydraulicMotors:
         Physical parameters.
     dt_s : float
         Tick period (s).
-    rng : numpy.random.Generator
-        Not used by the plant itself (the sensors add noise); kept for symmetry.
+    shared_supply : bool
+        The four valves on one pump whose pressure sags under their joint draw (the device;
+        default), or each valve on the full setting whatever the others draw (the bench).
     """
 
-    def __init__(self, params: HydraulicParams | None = None, dt_s: float = DT_S) -> None:
+    def __init__(
+        self,
+        params: HydraulicParams | None = None,
+        dt_s: float = DT_S,
+        *,
+        shared_supply: bool = True,
+    ) -> None:
         self.p = params or HydraulicParams()
+        self.shared_supply = shared_supply
         self.dt_s = dt_s
         p = self.p
         self.k_spring = np.asarray(p.spring_stiffness_nm_per_rad, dtype=float)
         if self.k_spring.shape != (N_JOINTS,):
             raise ValueError("spring_stiffness_nm_per_rad needs one value per joint (4)")
+        if p.daq_output_delay_ticks not in (0, 1):
+            raise ValueError(
+                f"daq_output_delay_ticks {p.daq_output_delay_ticks!r}: allowed are 0 (at once) "
+                "and 1 (latched on the next sample clock)"
+            )
         av, bv = second_order_zoh(p.valve_bandwidth_hz, p.valve_damping, dt_s)
         ah, bh = second_order_zoh(p.hose_bandwidth_hz, p.hose_damping, dt_s)
         self._av = tuple(float(v) for v in av.ravel())
@@ -205,7 +263,14 @@ class HydraulicMotors:
         self._ks_arr = np.array(self._ks_list)
         self._delay_n = max(0, round(p.hose_delay_s / dt_s))
         self._kv = p.valve_max_flow_m3_s / math.sqrt(p.supply_pressure_pa)
+        #: The pump unit's setting (Pa): what the relief valve holds.
+        self.supply_setting_pa = p.supply_pressure_pa
+        #: The pressure at the valves (Pa): the setting, less the sag while the valves
+        #: together draw more than the pump delivers (always the setting without a shared
+        #: supply).
         self.supply_pressure_pa = p.supply_pressure_pa
+        #: Flow drawn from the supply by the four valves in the last tick (m^3/s).
+        self.supply_draw_m3_s = 0.0
         self.powered = True
         self._coef = np.array(
             [
@@ -223,6 +288,9 @@ class HydraulicMotors:
                 p.viscous_friction_nm_s_per_rad,
                 dt_s,
                 1.0 / p.valve_full_scale_v,
+                p.dac_lsb_v,
+                p.dac_range_v,
+                float(p.daq_output_delay_ticks),
             ],
             dtype=float,
         )
@@ -240,6 +308,7 @@ class HydraulicMotors:
         "motor_velocity_rad_s",
         "spring_torque_nm",
         "valve_flow_m3_s",
+        "dac_output_v",
     )
     spool: np.ndarray
     spool_rate: np.ndarray
@@ -250,6 +319,7 @@ class HydraulicMotors:
     motor_velocity_rad_s: np.ndarray
     spring_torque_nm: np.ndarray
     valve_flow_m3_s: np.ndarray
+    dac_output_v: np.ndarray
 
     def reset(self, joint_angle_rad: np.ndarray | None = None) -> None:
         """Put the motors at rest with relaxed springs at ``joint_angle_rad``."""
@@ -265,10 +335,35 @@ class HydraulicMotors:
         self._delay_i = 0
         # The same torques as a list of floats, for callers that work per joint.
         self.spring_torque_list = [0.0] * N_JOINTS
+        self.supply_pressure_pa = self.supply_setting_pa
+        self.supply_draw_m3_s = 0.0
 
     def set_supply_pressure(self, pressure_pa: float) -> None:
-        """Change the supply pressure (the pump unit's high/low setting)."""
-        self.supply_pressure_pa = float(pressure_pa)
+        """Change the pump unit's setting (Section II-F: high or low, Pa).
+
+        Lowering it opens the relief valve: the pressure at the valves drops to the new
+        setting at once. Raising it lets the pump build the pressure up (its flow into the
+        supply line's compliance), within milliseconds.
+        """
+        self.supply_setting_pa = float(pressure_pa)
+        if not self.shared_supply or self.supply_pressure_pa > self.supply_setting_pa:
+            self.supply_pressure_pa = self.supply_setting_pa
+
+    def _update_supply(self, draw: float, conductance: float) -> None:
+        """The supply line after this tick's draw: ``C dPs/dt = Q_pump - Q_valves(Ps)``.
+
+        Backward Euler, with the valves' draw linearised about this tick's pressure
+        (``conductance`` = dQ/dPs), so the update is stable for any compliance; the relief
+        valve caps the pressure at the setting.
+        """
+        self.supply_draw_m3_s = draw
+        if not self.shared_supply:
+            return
+        p = self.p
+        k = self.dt_s / p.supply_compliance_m3_per_pa
+        ps = self.supply_pressure_pa + k * (p.pump_flow_m3_s - draw) / (1.0 + k * conductance)
+        setting = self.supply_setting_pa
+        self.supply_pressure_pa = setting if ps > setting else (0.0 if ps < 0.0 else ps)
 
     @property
     def chamber_pressures_pa(self) -> tuple[np.ndarray, np.ndarray]:
@@ -288,7 +383,7 @@ class HydraulicMotors:
         arithmetic in Python, which the tests hold it to.
         """
         dly = self._delay_n
-        _motor_kernel(
+        draw, conductance = _motor_kernel(
             self._state,
             self._delay_arr,
             self._delay_i,
@@ -298,9 +393,11 @@ class HydraulicMotors:
             joint_velocity,
             self.powered,
             self.supply_pressure_pa,
+            max(self.supply_setting_pa, 1.0),
             self._coef,
             self._ks_arr,
         )
+        self._update_supply(draw, conductance)
         self.spring_torque_list[:] = self.spring_torque_nm.tolist()
         if dly > 0:
             self._delay_i = (self._delay_i + 1) % dly
@@ -320,8 +417,13 @@ class HydraulicMotors:
         inv_fs = 1.0 / p.valve_full_scale_v
         powered = self.powered
         ps = self.supply_pressure_pa
-        # Both chambers stay between tank and supply pressure: |PL| <= Ps.
-        lim = max(ps, 1.0)
+        # The load pressure stays within the pump's setting (the relief valves'): |PL| <= Ps.
+        lim = max(self.supply_setting_pa, 1.0)
+        lsb = p.dac_lsb_v
+        dac_max = p.dac_range_v
+        latch = p.daq_output_delay_ticks > 0
+        draw = 0.0
+        conductance = 0.0
         av00, av01, av10, av11 = self._av
         bv0, bv1 = self._bv
         ah00, ah01, ah10, ah11 = self._ah
@@ -338,15 +440,24 @@ class HydraulicMotors:
         di = self._delay_i
         row = self._delay[di] if dly > 0 else None
         state = self._state.tolist()
-        spool, rate, hf_a, hr_a, pl_a, th_a, w_a, tau_a, qv_a = state
+        spool, rate, hf_a, hr_a, pl_a, th_a, w_a, tau_a, qv_a, ao_a = state
         ks_l = self._ks_list
         tau_l = self.spring_torque_list
         cmds = valve_command_v.tolist()
         qs = joint_angle_rad.tolist()
         qds = joint_velocity.tolist()
         for j in range(N_JOINTS):
-            # 1. valve amplifier limit, spool dynamics, full-stroke saturation, overlap
-            cmd = cmds[j] * inv_fs if powered else 0.0
+            # 0. the DAQ's analog output: range, quantisation, the latch at the next clock
+            v = cmds[j]
+            v = dac_max if v > dac_max else (-dac_max if v < -dac_max else v)
+            if lsb > 0.0:
+                v = math.floor(v / lsb + 0.5) * lsb
+            if latch:
+                v, ao_a[j] = ao_a[j], v
+            else:
+                ao_a[j] = v
+            # 1. valve amplifier (off without power enable), spool dynamics, saturation, overlap
+            cmd = v * inv_fs if powered else 0.0
             cmd = 1.0 if cmd > 1.0 else (-1.0 if cmd < -1.0 else cmd)
             x = spool[j]
             xr = rate[j]
@@ -368,7 +479,13 @@ class HydraulicMotors:
                 drop = ps + pl
             else:
                 drop = 0.0
-            q_valve = kv * opening * math.sqrt(drop) if drop > 0.0 else 0.0
+            if drop > 0.0:
+                root = math.sqrt(drop)
+                q_valve = kv * opening * root
+                draw += abs(q_valve)
+                conductance += 0.5 * kv * abs(opening) / root
+            else:
+                q_valve = 0.0
             qv_a[j] = q_valve
             # 3. hose: transport delay, then the line lag
             if row is not None:
@@ -409,6 +526,7 @@ class HydraulicMotors:
             tau_a[j] = tau_s
             tau_l[j] = tau_s
         self._state[:] = state
+        self._update_supply(draw, conductance)
         if dly > 0:
             self._delay_i = (di + 1) % dly
         return self.spring_torque_nm

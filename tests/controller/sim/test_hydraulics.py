@@ -19,11 +19,19 @@ from controller.sim.hydraulics import HydraulicMotors, HydraulicParams, second_o
 ZERO = np.zeros(N_JOINTS)
 
 
+# The valve alone: no DAC steps and a supply that holds its pressure, so that flows and spool
+# positions can be compared with the valve's own laws to the last digits.
+VALVE_ONLY = HydraulicParams(dac_lsb_v=0.0)
+
+
 def _hold_spool(motors: HydraulicMotors, opening: np.ndarray) -> np.ndarray:
-    """Put the spool at rest at ``opening`` and return the command (V) that keeps it there."""
+    """Put the spool at rest at ``opening`` and return the command (V) that keeps it there
+    (also what the DAQ's output latch holds from the tick before)."""
     motors.spool[:] = opening
     motors.spool_rate[:] = 0.0
-    return opening * motors.p.valve_full_scale_v
+    command = opening * motors.p.valve_full_scale_v
+    motors.dac_output_v[:] = command
+    return command
 
 
 def _ramp_joint_and_hold(
@@ -119,10 +127,10 @@ def test_hose_transport_delay_is_measured_from_a_valve_step(hose_delay_s: float)
 
 
 def test_valve_flow_is_bounded_at_full_stroke_and_full_scale_voltage() -> None:
-    p = HydraulicParams()
+    p = VALVE_ONLY
 
     def run(command_v: float) -> tuple[np.ndarray, np.ndarray]:
-        motors = HydraulicMotors(p)
+        motors = HydraulicMotors(p, shared_supply=False)
         flows = np.empty((50, N_JOINTS))
         spools = np.empty((50, N_JOINTS))
         for i in range(50):
@@ -152,9 +160,9 @@ def test_valve_flow_is_bounded_at_full_stroke_and_full_scale_voltage() -> None:
 
 @pytest.mark.parametrize("opening", [0.5, -0.5, 0.9])
 def test_valve_flow_follows_the_square_root_of_the_pressure_drop(opening: float) -> None:
-    p = HydraulicParams()
+    p = VALVE_ONLY
     ps = p.supply_pressure_pa
-    motors = HydraulicMotors(p)
+    motors = HydraulicMotors(p, shared_supply=False)
     cmd = _hold_spool(motors, np.full(N_JOINTS, opening))
     load = np.array([0.0, 0.25, 0.5, 0.75]) * ps * math.copysign(1.0, opening)
     motors.load_pressure_pa[:] = load
@@ -251,3 +259,100 @@ def test_the_compiled_step_equals_the_python_reference_bit_for_bit() -> None:
         q = q + 1e-3 * qd
         qd = 0.95 * qd + 0.02 * ta
     assert np.abs(a.motor_velocity_rad_s).max() > 0 or np.abs(a.spring_torque_nm).max() > 1.0
+
+
+# ----------------------------------------------------------------- the shared supply
+
+
+def _run_free(motors: HydraulicMotors, command_v: np.ndarray, ticks: int) -> np.ndarray:
+    """Drive the motors with the links following them (springs relaxed, so the oil flows
+    through the motors instead of winding the springs up); return the supply pressure of
+    every tick (Pa)."""
+    ps = np.empty(ticks)
+    for i in range(ticks):
+        motors.step(command_v, motors.motor_angle_rad.copy(), motors.motor_velocity_rad_s.copy())
+        ps[i] = motors.supply_pressure_pa
+    return ps
+
+
+@pytest.mark.parametrize("n_open", [2, 3, 4])
+def test_the_supply_sags_until_the_valves_draw_what_the_pump_delivers(n_open: int) -> None:
+    p = HydraulicParams()
+    motors = HydraulicMotors(p)
+    command = np.zeros(N_JOINTS)
+    command[:n_open] = 2.0 * p.valve_full_scale_v  # full stroke
+    ps = _run_free(motors, command, 400)
+    # each open valve alone would draw 5.5e-4 m^3/s, more than half the pump's 8.0e-4
+    assert n_open * p.valve_max_flow_m3_s > p.pump_flow_m3_s
+    assert ps[-1] < 0.8 * p.supply_pressure_pa
+    # steady: the last 50 ticks agree to 0.1 %, and the draw equals the pump's flow
+    np.testing.assert_allclose(ps[-50:], ps[-1], rtol=1e-3)
+    assert motors.supply_draw_m3_s == pytest.approx(p.pump_flow_m3_s, rel=1e-3)
+    flows = motors.valve_flow_m3_s
+    np.testing.assert_allclose(flows[n_open:], 0.0)
+    # each open valve's flow is its orifice law at the sagged pressure
+    kv = p.valve_max_flow_m3_s / math.sqrt(p.supply_pressure_pa)
+    drop = motors.supply_pressure_pa - motors.load_pressure_pa[:n_open]
+    np.testing.assert_allclose(flows[:n_open], kv * np.sqrt(drop), rtol=1e-9)
+
+
+def test_one_valve_at_full_stroke_does_not_sag_the_supply() -> None:
+    p = HydraulicParams()
+    motors = HydraulicMotors(p)
+    command = np.array([2.0 * p.valve_full_scale_v, 0.0, 0.0, 0.0])
+    ps = _run_free(motors, command, 300)
+    assert motors.valve_flow_m3_s[0] > 0.8 * p.valve_max_flow_m3_s  # it does draw
+    np.testing.assert_array_equal(ps, p.supply_pressure_pa)
+
+
+def test_without_a_shared_supply_every_valve_keeps_the_full_pressure() -> None:
+    p = HydraulicParams()
+    motors = HydraulicMotors(p, shared_supply=False)
+    ps = _run_free(motors, np.full(N_JOINTS, 2.0 * p.valve_full_scale_v), 300)
+    np.testing.assert_array_equal(ps, p.supply_pressure_pa)
+    assert motors.supply_draw_m3_s > 2.0 * p.pump_flow_m3_s
+
+
+def test_the_low_setting_drops_at_once_and_the_pump_builds_the_high_one_again() -> None:
+    motors = HydraulicMotors()
+    motors.set_supply_pressure(device.SUPPLY_PRESSURE_LOW_PA)
+    assert motors.supply_pressure_pa == device.SUPPLY_PRESSURE_LOW_PA
+    ps = _run_free(motors, ZERO, 5)
+    np.testing.assert_array_equal(ps, device.SUPPLY_PRESSURE_LOW_PA)  # the relief holds it
+    motors.set_supply_pressure(device.SUPPLY_PRESSURE_HIGH_PA)
+    ps = _run_free(motors, ZERO, 20)
+    # the pump's 8.0e-4 m^3/s fills the line's 1e-12 m^3/Pa at 0.8 MPa per tick
+    rise = motors.p.pump_flow_m3_s * DT_S / motors.p.supply_compliance_m3_per_pa
+    assert ps[0] == pytest.approx(device.SUPPLY_PRESSURE_LOW_PA + rise, rel=1e-9)
+    assert ps[1] > ps[0]
+    assert ps[-1] == device.SUPPLY_PRESSURE_HIGH_PA
+
+
+# ------------------------------------------------------------- the DAQ's analog outputs
+
+
+def test_the_dac_quantises_and_limits_the_valve_command() -> None:
+    p = HydraulicParams()
+    motors = HydraulicMotors(p)
+    commands = np.array([0.1234567, -0.0001, 12.0, -30.0])
+    motors.step(commands, ZERO, ZERO)
+    lsb = 20.0 / 65536.0  # 16 bits over +/-10 V
+    expected = np.array([round(0.1234567 / lsb) * lsb, 0.0, 10.0, -10.0])
+    np.testing.assert_allclose(motors.dac_output_v, expected, rtol=0, atol=1e-15)
+    assert motors.dac_output_v[0] != commands[0]
+
+
+@pytest.mark.parametrize("delay_ticks", [0, 1])
+def test_a_command_reaches_the_spool_after_the_daq_latch(delay_ticks: int) -> None:
+    motors = HydraulicMotors(HydraulicParams(daq_output_delay_ticks=delay_ticks))
+    spools = []
+    for _ in range(3):
+        motors.step(np.full(N_JOINTS, 0.5), ZERO, ZERO)
+        spools.append(float(motors.spool[0]))
+    moved = [abs(s) > 1e-6 for s in spools]
+    assert moved.index(True) == delay_ticks
+
+
+def test_a_daq_delay_other_than_0_or_1_tick_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"daq_output_delay_ticks 2: allowed are 0"):
+        HydraulicMotors(HydraulicParams(daq_output_delay_ticks=2))
