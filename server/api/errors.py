@@ -5,7 +5,9 @@ Every 422 has FastAPI's shape, ``{"detail": [{"loc": [...], "msg": ..., "type": 
 two additions: ``field`` (the dotted path, ``body.upper_arm_length_mm``) and, where the schema
 bounds the value, ``ctx`` with the bound (``{"ge": 30, "le": 200}``) and the rejected ``input``.
 A protocol's problems are all reported at once, each with ``input`` (the value as typed) and
-``ctx.allowed`` (the allowed range in the field's unit).
+``ctx.allowed`` (the allowed range in the field's unit). A value that does not match a field's
+``pattern`` is said in words ("not valid; allowed: 3-32 characters: letters A-Z or a-z, ..."),
+the regex kept in ``ctx.pattern``.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from server.core.errors import (
     ProblemsError,
     UnavailableError,
 )
+from server.schemas.common import pattern_words
 from server.trials.disk import is_disk_full
 
 __all__ = ["install_error_handlers", "validation_detail"]
@@ -79,6 +82,17 @@ def _plain(value: Any, depth: int = 0) -> Any:
     return _text(str(value))
 
 
+def _message(err: Any) -> str:
+    """The error's message; for a pattern with a description
+    (:func:`server.schemas.common.in_words`), what the pattern allows in words instead of
+    pydantic's "String should match pattern '^...$'"."""
+    if err.get("type") == "string_pattern_mismatch" and isinstance(err.get("ctx"), dict):
+        words = pattern_words(err["ctx"].get("pattern"))
+        if words is not None:
+            return f"not valid; allowed: {words}"
+    return str(err.get("msg", ""))
+
+
 def validation_detail(errors: Any) -> list[dict[str, Any]]:
     """Pydantic/FastAPI errors as JSON-safe dicts with a ``field`` path; the rejected input and
     the bounds echoed in bounded form (:func:`_plain`), at most :data:`MAX_ERRORS` of them."""
@@ -88,7 +102,7 @@ def validation_detail(errors: Any) -> list[dict[str, Any]]:
         loc = [x if isinstance(x, int) else _text(str(x)) for x in err.get("loc", ())]
         item: dict[str, Any] = {
             "loc": loc,
-            "msg": _text(str(err.get("msg", ""))),
+            "msg": _text(_message(err)),
             "type": _text(str(err.get("type", "value_error"))),
             "field": ".".join(str(x) for x in loc),
         }

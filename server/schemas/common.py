@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, Final
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
@@ -17,22 +17,67 @@ __all__ = [
     "Text",
     "Username",
     "ValidationError",
+    "in_words",
+    "pattern_words",
 ]
+
+#: What each ``pattern`` of a field allows, in words (registered by :func:`in_words`, looked
+#: up by :func:`pattern_words`): a 422 says these words, not pydantic's "String should match
+#: pattern '^...$'", and the OpenAPI document keeps the pattern itself.
+_PATTERN_WORDS: Final[dict[str, str]] = {}
+
+
+def in_words(pattern: str, words: str) -> str:
+    """``pattern`` as it is, with ``words`` (what it allows, for a person: "3-32 characters:
+    letters A-Z or a-z, ...") kept as its description in the 422's message. Written where the
+    pattern is declared: ``StringConstraints(pattern=in_words(r"^[a-z_]{1,40}$", "..."))``.
+    One pattern has one description: the same pattern with other words is an error."""
+    known = _PATTERN_WORDS.setdefault(pattern, words)
+    if known != words:
+        raise ValueError(f"pattern {pattern!r} is already described as {known!r}, not {words!r}")
+    return pattern
+
+
+def pattern_words(pattern: object) -> str | None:
+    """What ``pattern`` allows in words, or None if it has no description (or is no string)."""
+    return _PATTERN_WORDS.get(pattern) if isinstance(pattern, str) else None
+
 
 #: Text without control characters other than tab, newline and carriage return (a NUL byte
 #: cannot be stored in PostgreSQL text, and no person types the others).
-NO_CONTROL_CHARS = r"^[^\x00-\x08\x0b\x0c\x0e-\x1f\x7f]*$"
+NO_CONTROL_CHARS = in_words(
+    r"^[^\x00-\x08\x0b\x0c\x0e-\x1f\x7f]*$",
+    "text without control characters other than tab, new line and carriage return",
+)
+#: Text without control characters at all (one line, no tab), not only white space.
+_ONE_LINE = in_words(
+    r"^[^\x00-\x1f\x7f]*\S[^\x00-\x1f\x7f]*$",
+    "one line of text, not only spaces, without a tab or other control character",
+)
 
 ShortText = Annotated[str, StringConstraints(max_length=200, pattern=NO_CONTROL_CHARS)]
 Text = Annotated[str, StringConstraints(max_length=4000, pattern=NO_CONTROL_CHARS)]
-Reason = Annotated[
+Reason = Annotated[str, StringConstraints(min_length=3, max_length=1000, pattern=_ONE_LINE)]
+Name = Annotated[
     str,
     StringConstraints(
-        min_length=3, max_length=1000, pattern=r"^[^\x00-\x1f\x7f]*\S[^\x00-\x1f\x7f]*$"
+        pattern=in_words(
+            r"^[A-Za-z0-9][A-Za-z0-9_.-]{2,31}$",
+            "3-32 characters: letters A-Z or a-z, digits, '.', '_' or '-', "
+            "starting with a letter or digit",
+        )
     ),
 ]
-Name = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{2,31}$")]
-Username = Annotated[str, StringConstraints(pattern=r"^[a-z0-9][a-z0-9_.-]{1,63}$")]
+Username = Annotated[
+    str,
+    StringConstraints(
+        pattern=in_words(
+            r"^[a-z0-9][a-z0-9_.-]{1,63}$",
+            "2-64 characters: lower-case letters a-z, digits, '.', '_' or '-', "
+            "starting with a letter or digit",
+        )
+    ),
+]
 
 
 class Message(BaseModel):

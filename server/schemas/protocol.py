@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints
 
-from server.schemas.common import NO_CONTROL_CHARS, Text
+from server.schemas.common import NO_CONTROL_CHARS, Text, in_words
 
 __all__ = [
     "BlockIn",
@@ -41,7 +41,16 @@ BlockKind = Literal[
     "rest",
 ]
 ProtocolName = Annotated[
-    str, StringConstraints(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9 _.()-]*$")
+    str,
+    StringConstraints(
+        min_length=1,
+        max_length=100,
+        pattern=in_words(
+            r"^[A-Za-z0-9][A-Za-z0-9 _.()-]*$",
+            "letters A-Z or a-z, digits, spaces, '.', '_', '-', '(' or ')', "
+            "starting with a letter or digit",
+        ),
+    ),
 ]
 Label = Annotated[str, StringConstraints(max_length=100, pattern=NO_CONTROL_CHARS)]
 JointRef = int | Annotated[str, StringConstraints(max_length=8)]

@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 from pydantic.json_schema import SkipJsonSchema
 
 from server.core.security import MAX_PASSWORD_CHARS, MIN_PASSWORD_CHARS
-from server.schemas.common import NoNullUpdate, Username
+from server.schemas.common import NoNullUpdate, Username, in_words
 
 __all__ = [
     "LoginRequest",
@@ -29,13 +29,22 @@ RoleName = Literal["viewer", "operator", "clinician", "admin"]
 Password = Annotated[
     str,
     StringConstraints(
-        min_length=MIN_PASSWORD_CHARS, max_length=MAX_PASSWORD_CHARS, pattern=r"^[^\x00]*$"
+        min_length=MIN_PASSWORD_CHARS,
+        max_length=MAX_PASSWORD_CHARS,
+        pattern=in_words(r"^[^\x00]*$", "any characters but the NUL character (\\x00)"),
     ),
 ]
 # What a login form accepts: anything a person may type (checked against the hash, not a policy).
 LoginPassword = Annotated[str, StringConstraints(min_length=1, max_length=MAX_PASSWORD_CHARS)]
 LoginName = Annotated[
-    str, StringConstraints(min_length=1, max_length=64, pattern=r"^[^\x00-\x1f\x7f]*$")
+    str,
+    StringConstraints(
+        min_length=1,
+        max_length=64,
+        pattern=in_words(
+            r"^[^\x00-\x1f\x7f]*$", "text without a tab, new line or other control character"
+        ),
+    ),
 ]
 
 
@@ -51,7 +60,7 @@ class UserCreate(BaseModel):
             ]
         },
     )
-    username: Username = Field(description="1-64 characters: a-z 0-9 _ . -")
+    username: Username = Field(description="2-64 characters: a-z 0-9 _ . -")
     role: RoleName
     password: Password = Field(description=f"{MIN_PASSWORD_CHARS}-{MAX_PASSWORD_CHARS} characters")
 

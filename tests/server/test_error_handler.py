@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from server.api.errors import validation_detail
 from server.api.limits import MAX_JSON_KEYS, parse_json_body
+from server.schemas.common import in_words, pattern_words
 from tests.server.conftest import PATIENT, Api
 
 # Text with everything, lone surrogates (category Cs) included.
@@ -147,3 +148,58 @@ def test_a_valid_pair_of_surrogates_is_a_character(hapi: Api) -> None:
     r = _post(hapi, _body("diagnosis", '"stroke \\ud83d\\ude00"'))
     assert r.status_code == 201, r.text
     assert r.json()["diagnosis"] == "stroke \U0001f600"
+
+
+# ---- patterns in words ---------------------------------------------------------------------
+
+
+def _patterns(node: Any) -> set[str]:
+    """Every ``pattern`` of a JSON schema document."""
+    if isinstance(node, list):
+        return set().union(*map(_patterns, node)) if node else set()
+    if not isinstance(node, dict):
+        return set()
+    found = {node["pattern"]} if isinstance(node.get("pattern"), str) else set()
+    return found.union(*map(_patterns, node.values()))
+
+
+def test_every_pattern_of_the_api_is_described_in_words(hapi: Api) -> None:
+    doc = hapi.client.get("/openapi.json")
+    assert doc.status_code == 200, doc.text[:200]
+    patterns = _patterns(doc.json())
+    assert len(patterns) >= 9, patterns  # name, user name, protocol name, texts, filter, step
+    assert {p for p in patterns if pattern_words(p) is None} == set()
+
+
+def test_a_query_a_path_and_a_body_say_their_pattern_in_words(hapi: Api) -> None:
+    r = hapi.client.get("/api/v1/audit?username=dr%20smith", headers=hapi.as_role("clinician"))
+    assert r.status_code == 422, r.text
+    (item,) = r.json()["detail"]
+    assert item["field"] == "query.username" and item["input"] == "dr smith"
+    allowed = "only letters A-Z or a-z, digits, '.', '_', ':' or '-'"
+    assert item["msg"] == f"not valid; allowed: {allowed}"
+    ids = "00000000-0000-4000-8000-000000000000"
+    r = hapi.client.post(
+        f"/api/v1/sessions/{ids}/checklists/{ids}/steps/Bad-Key/skip",
+        json={"reason": "a\tb"},
+        headers=hapi.as_role("clinician"),
+    )
+    assert r.status_code == 422, r.text
+    said = {item["field"]: item["msg"] for item in r.json()["detail"]}
+    assert said == {
+        "path.step_key": "not valid; allowed: 1-40 characters: lower-case letters a-z or '_'",
+        "body.reason": "not valid; allowed: one line of text, not only spaces, without a tab "
+        "or other control character",
+    }
+    assert "should match pattern" not in r.text
+
+
+def test_a_pattern_without_words_keeps_its_message_and_one_pattern_has_one_description() -> None:
+    err = {"loc": ("body", "x"), "type": "string_pattern_mismatch", "input": "?"}
+    unknown = {**err, "msg": "String should match pattern '^x$'", "ctx": {"pattern": "^x$"}}
+    assert validation_detail([unknown])[0]["msg"] == "String should match pattern '^x$'"
+    for ctx in ({"pattern": ["^x$"]}, {"pattern": None}, "^x$", None):  # no str: no lookup
+        assert validation_detail([{**err, "msg": "m", "ctx": ctx}])[0]["msg"] == "m"
+    assert in_words(r"^[a-z_]{1,40}$", "1-40 characters: lower-case letters a-z or '_'")
+    with pytest.raises(ValueError, match="already described"):
+        in_words(r"^[a-z_]{1,40}$", "other words")

@@ -89,6 +89,32 @@ def test_bad_input_is_422_naming_the_field_and_the_range(api: Api) -> None:
     assert _count(api, Patient) == 0
 
 
+CODE_WORDS = (
+    "3-32 characters: letters A-Z or a-z, digits, '.', '_' or '-', starting with a letter or digit"
+)
+
+
+def test_a_bad_code_is_said_in_words_and_nothing_is_stored(api: Api) -> None:
+    """A code its pattern refuses: the 422 says what is allowed in words, not pydantic's
+    "String should match pattern '^...$'", and echoes the code given; nothing is written."""
+    c = api.as_role("clinician")
+    p = api.patient(code="abc")  # 3 characters, the fewest
+    rows = _count(api, AuditEntry)
+    for code in ("a", "ab", "a b", "-abc", "_abc", "Müller", "LMP/0042", "x" * 33):
+        r = api.client.post("/api/v1/patients", json={**PATIENT, "code": code}, headers=c)
+        assert r.status_code == 422, code
+        (item,) = r.json()["detail"]
+        assert (item["field"], item["type"]) == ("body.code", "string_pattern_mismatch")
+        assert item["input"] == code  # the value given is named (the console shows it: “a b”:)
+        assert item["msg"] == f"not valid; allowed: {CODE_WORDS}", item
+        assert "should match pattern" not in r.text and "A-Za-z0-9" not in item["msg"]
+        r = api.client.patch(f"/api/v1/patients/{p['id']}", json={"code": code}, headers=c)
+        assert r.status_code == 422 and r.json()["detail"][0]["msg"].endswith(CODE_WORDS), code
+    assert _count(api, Patient) == 1 and _count(api, AuditEntry) == rows
+    assert api.client.get(f"/api/v1/patients/{p['id']}", headers=c).json()["code"] == "abc"
+    assert api.patient(code="x" * 32)["code"] == "x" * 32  # 32 characters, the most
+
+
 def test_updates_keep_unset_fields_and_refuse_null_for_required_ones(api: Api) -> None:
     p = api.patient()
     c = api.as_role("clinician")

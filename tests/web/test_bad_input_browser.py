@@ -9,7 +9,7 @@ The login form is the one form whose error names no value and no range, on purpo
 user name or password marks both fields with "wrong user name or password", without saying which
 of the two is wrong (that would tell a stranger which user names exist).
 
-Forms tested elsewhere: the new patient (height, test_workflow_browser.py), the protocol editor
+Forms tested elsewhere: the new patient's height (test_workflow_browser.py), the protocol editor
 with its block form (amplitude) and the new user (user name, test_admin_pages_browser.py), the
 two new passwords that differ at the first login (test_first_login_browser.py).
 
@@ -149,6 +149,34 @@ def test_patient_edit_refuses_a_birth_year_and_keeps_the_record(
     assert unexpected(errors) == [], errors
 
 
+# --- patients: a new one's code -------------------------------------------------------------
+def test_new_patient_refuses_a_code_in_words_and_stores_nothing(
+    page: Page, console: Console, errors: list[str]
+) -> None:
+    before = api(console).get("/patients").json()["count"]
+    login(page, console, "clinician")
+    page.goto(console.url + "/#/patients")
+    page.get_by_role("button", name="New patient").click()
+    typed = {"Birth year": "1962", "Body mass (kg)": "68", "Height (m)": "1.66"}
+    for label, value in typed.items():
+        page.get_by_label(label, exact=True).fill(value)
+    code = page.get_by_label("Code (pseudonym)", exact=True)
+    code.fill("a")  # "a" is also in what is allowed (a-z): the value is still named
+    page.get_by_role("button", name="Create patient").click()
+    allowed = "3-32 characters: letters A-Z or a-z, digits, '.', '_' or '-', starting with a"
+    assert_field_error(code, "“a”: not valid; allowed: " + allowed)
+    expect(code).not_to_have_accessible_description(re.compile("should match pattern|A-Za-z0-9"))
+    expect(page.get_by_role("alert")).to_contain_text("Nothing was saved")
+    shot(page, "patient-new-code")
+    assert api(console).get("/patients").json()["count"] == before
+    good = f"BI-N-{tag()}"
+    code.fill(good)
+    page.get_by_role("button", name="Create patient").click()
+    expect(page.get_by_role("status").filter(has_text="created")).to_contain_text(good)
+    assert api(console).get("/patients").json()["count"] == before + 1
+    assert unexpected(errors) == [], errors
+
+
 # --- the first login's new password ---------------------------------------------------------
 def test_first_login_refuses_a_short_new_password(
     page: Page, console: Console, errors: list[str]
@@ -204,7 +232,11 @@ def test_audit_filter_refuses_a_user_name_and_shows_no_stale_rows(
     user = page.get_by_label("User name")
     user.fill("dr smith")
     page.get_by_role("button", name="Filter").click()
-    assert_field_error(user, "“dr smith”", "up to 64 letters, digits and _ . : -")
+    assert_field_error(
+        user,
+        "“dr smith”: not valid; allowed: only letters A-Z or a-z, digits,",
+        "up to 64 letters, digits and _ . : -",
+    )
     expect(page.get_by_role("alert")).to_contain_text("A filter is not valid")
     expect(rows).to_have_count(0)  # not the unfiltered rows as if they matched
     shot(page, "audit-user-name")

@@ -24,6 +24,7 @@ from server.schemas.audit import (
     AuditProblemPublic,
     AuditVerifyPublic,
 )
+from server.schemas.common import in_words
 
 __all__ = ["router"]
 
@@ -39,7 +40,15 @@ def _iso_only(value: object) -> object:
 
 
 IsoDateTime = Annotated[dt.datetime, BeforeValidator(_iso_only)]
-Filter = Annotated[str, StringConstraints(max_length=64, pattern=r"^[A-Za-z0-9_.:-]*$")]
+Filter = Annotated[
+    str,
+    StringConstraints(
+        max_length=64,
+        pattern=in_words(
+            r"^[A-Za-z0-9_.:-]*$", "only letters A-Z or a-z, digits, '.', '_', ':' or '-'"
+        ),
+    ),
+]
 
 
 @router.get(

@@ -21,11 +21,18 @@ from server.schemas.checklist import (
     StepSkip,
     TemplatePublic,
 )
+from server.schemas.common import in_words
 
 __all__ = ["router"]
 
 router = api_router(tags=["checklists"], responses=responses(AUTH, UNAVAILABLE))
-StepKey = Annotated[str, Path(pattern=r"^[a-z_]{1,40}$", description="the step's key")]
+StepKey = Annotated[
+    str,
+    Path(
+        pattern=in_words(r"^[a-z_]{1,40}$", "1-40 characters: lower-case letters a-z or '_'"),
+        description="the step's key",
+    ),
+]
 
 
 @router.get(

@@ -2961,7 +2961,7 @@ export interface components {
         UserCreate: {
             /**
              * Username
-             * @description 1-64 characters: a-z 0-9 _ . -
+             * @description 2-64 characters: a-z 0-9 _ . -
              */
             username: string;
             /**

@@ -17,6 +17,14 @@ describe("fieldErrors", () => {
     const f = fieldErrors({ detail: [item(["query", "limit"], "Input should be less than or equal to 10", 1)] });
     expect(f["query.limit"]).toBe("1: Input should be less than or equal to 10");
   });
+  it("does not take a letter or digit of what is allowed for the value", () => {
+    const msg = "not valid; allowed: 3-32 characters: letters A-Z or a-z, digits, '.', '_' or '-', starting with a letter or digit";
+    for (const code of ["a", "3", "-", "a b"]) {
+      expect(fieldErrors({ detail: [item(["body", "code"], msg, code)] }).code).toBe(`“${code}”: ${msg}`);
+    }
+    const named = "t1_s=1 is not allowed; allowed 2 < t1_s <= 9 s";
+    expect(fieldErrors({ detail: [item(["query", "t1_s"], named, 1)] })["query.t1_s"]).toBe(named);
+  });
   it("says (empty) for an empty value and cuts a long one", () => {
     const f = fieldErrors({
       detail: [item(["body", "a"], "too short", ""), item(["body", "b"], "too long", "x".repeat(300))],

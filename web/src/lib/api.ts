@@ -96,14 +96,17 @@ function typed(input: unknown): string | null {
   return null;
 }
 
-/** Whether `msg` names `value` as a whole (172 in "height 172 m", not 1 in "less than 10"). */
+/** Whether `msg` names `value` as a whole (172 in "height 172 m", not 1 in "less than 10"),
+ *  before what it says is allowed: not "a" or "3" in "not valid; allowed: 3-32 characters:
+ *  letters A-Z or a-z, ..., starting with a letter or digit". */
 function mentions(msg: string, value: string): boolean {
-  let at = msg.indexOf(value);
+  const said = msg.split(/\ballowed\b/)[0];
+  let at = said.indexOf(value);
   while (at >= 0) {
-    const before = at === 0 ? "" : msg[at - 1];
-    const after = msg[at + value.length] ?? "";
+    const before = at === 0 ? "" : said[at - 1];
+    const after = said[at + value.length] ?? "";
     if (!/[0-9A-Za-z.]/.test(before) && !/[0-9A-Za-z]/.test(after)) return true;
-    at = msg.indexOf(value, at + 1);
+    at = said.indexOf(value, at + 1);
   }
   return false;
 }

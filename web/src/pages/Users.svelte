@@ -95,7 +95,7 @@
         <label for="u-name">User name</label>
         <input id="u-name" autocomplete="off" bind:value={username} aria-invalid={err("username") ? "true" : undefined} aria-describedby={err("username") ? "u-name-err u-name-hint" : "u-name-hint"} />
         {#if err("username")}<p class="field-error" id="u-name-err">{err("username")}</p>{/if}
-        <p class="hint" id="u-name-hint">1–64 characters: a–z 0–9 _ . - (lower case, starting with a letter or digit)</p>
+        <p class="hint" id="u-name-hint">2–64 characters: a–z 0–9 _ . - (lower case, starting with a letter or digit)</p>
       </div>
       <div>
         <label for="u-role">Role</label>
