@@ -48,7 +48,9 @@ from controller.device import DT_S, N_JOINTS
 
 __all__ = ["HydraulicMotors", "HydraulicParams", "second_order_zoh"]
 
-_ST_SPOOL, _ST_RATE, _ST_HF, _ST_HR, _ST_PL, _ST_TH, _ST_W, _ST_TAU, _ST_QV, _ST_AO = range(10)
+_ST_SPOOL, _ST_RATE, _ST_HF, _ST_HR, _ST_PL, _ST_TH, _ST_W, _ST_TAU, _ST_QV, _ST_AO, _ST_HY = range(
+    11
+)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -79,6 +81,7 @@ def _motor_kernel(
     ov, kv, d, ct, cl = coef[12], coef[13], coef[14], coef[15], coef[16]
     f_break, f_coul, f_visc, dt, inv_fs = coef[17], coef[18], coef[19], coef[20], coef[21]
     lsb, dac_max, latch = coef[22], coef[23], coef[24] > 0.0
+    bias, half_hys, rate_max = coef[25], coef[26], coef[27]
     draw = 0.0
     conductance = 0.0
     for j in range(cmds.shape[0]):
@@ -90,12 +93,30 @@ def _motor_kernel(
             v, state[_ST_AO, j] = state[_ST_AO, j], v
         else:
             state[_ST_AO, j] = v
-        cmd = v * inv_fs if powered else 0.0
-        cmd = 1.0 if cmd > 1.0 else (-1.0 if cmd < -1.0 else cmd)
+        if powered:
+            cmd = v * inv_fs + bias
+            cmd = 1.0 if cmd > 1.0 else (-1.0 if cmd < -1.0 else cmd)
+            y = state[_ST_HY, j]
+            if cmd > y + half_hys:
+                y = cmd - half_hys
+            elif cmd < y - half_hys:
+                y = cmd + half_hys
+            state[_ST_HY, j] = y
+            cmd = y
+        else:
+            cmd = 0.0
+            state[_ST_HY, j] = 0.0
         x = state[_ST_SPOOL, j]
         xr = state[_ST_RATE, j]
         x_new = av00 * x + av01 * xr + bv0 * cmd
         xr = av10 * x + av11 * xr + bv1 * cmd
+        if rate_max > 0.0:
+            step_max = rate_max * dt
+            if x_new > x + step_max:
+                x_new = x + step_max
+            elif x_new < x - step_max:
+                x_new = x - step_max
+            xr = rate_max if xr > rate_max else (-rate_max if xr < -rate_max else xr)
         x = 1.0 if x_new > 1.0 else (-1.0 if x_new < -1.0 else x_new)
         state[_ST_SPOOL, j] = x
         state[_ST_RATE, j] = xr
@@ -168,6 +189,16 @@ class HydraulicParams:
     valve_damping: float = 0.7
     # Spool overlap as a fraction of full stroke: no flow inside it (small-signal nonlinearity).
     valve_overlap: float = 0.0
+    # The spool's offset at zero command, as a fraction of full stroke, while the amplifier is
+    # powered (without power the spool springs to centre).
+    valve_null_bias: float = 0.0
+    # Hysteresis: the width (fraction of full stroke) of the play between command and spool.
+    valve_hysteresis: float = 0.0
+    # The fastest the spool can move (full strokes per second; 0: no limit): the pilot
+    # stage's flow limit, which lowers the bandwidth at large amplitudes. 800/s is about the
+    # least that leaves the quoted 300 Hz intact at +/-40 % of stroke, the amplitude at which
+    # valve makers commonly state the frequency response: 2 pi x 300 Hz x 0.4 = 754/s.
+    valve_max_spool_rate_per_s: float = 800.0
     # Flow at full stroke with the whole supply pressure across the valve (m^3/s).
     valve_max_flow_m3_s: float = 5.5e-4
     hose_delay_s: float = 0.001
@@ -291,6 +322,9 @@ class HydraulicMotors:
                 p.dac_lsb_v,
                 p.dac_range_v,
                 float(p.daq_output_delay_ticks),
+                p.valve_null_bias,
+                0.5 * p.valve_hysteresis,
+                p.valve_max_spool_rate_per_s,
             ],
             dtype=float,
         )
@@ -309,6 +343,7 @@ class HydraulicMotors:
         "spring_torque_nm",
         "valve_flow_m3_s",
         "dac_output_v",
+        "valve_hysteresis_out",
     )
     spool: np.ndarray
     spool_rate: np.ndarray
@@ -320,6 +355,7 @@ class HydraulicMotors:
     spring_torque_nm: np.ndarray
     valve_flow_m3_s: np.ndarray
     dac_output_v: np.ndarray
+    valve_hysteresis_out: np.ndarray
 
     def reset(self, joint_angle_rad: np.ndarray | None = None) -> None:
         """Put the motors at rest with relaxed springs at ``joint_angle_rad``."""
@@ -422,6 +458,9 @@ class HydraulicMotors:
         lsb = p.dac_lsb_v
         dac_max = p.dac_range_v
         latch = p.daq_output_delay_ticks > 0
+        bias = p.valve_null_bias
+        half_hys = 0.5 * p.valve_hysteresis
+        rate_max = p.valve_max_spool_rate_per_s
         draw = 0.0
         conductance = 0.0
         av00, av01, av10, av11 = self._av
@@ -440,7 +479,7 @@ class HydraulicMotors:
         di = self._delay_i
         row = self._delay[di] if dly > 0 else None
         state = self._state.tolist()
-        spool, rate, hf_a, hr_a, pl_a, th_a, w_a, tau_a, qv_a, ao_a = state
+        spool, rate, hf_a, hr_a, pl_a, th_a, w_a, tau_a, qv_a, ao_a, hy_a = state
         ks_l = self._ks_list
         tau_l = self.spring_torque_list
         cmds = valve_command_v.tolist()
@@ -456,13 +495,33 @@ class HydraulicMotors:
                 v, ao_a[j] = ao_a[j], v
             else:
                 ao_a[j] = v
-            # 1. valve amplifier (off without power enable), spool dynamics, saturation, overlap
-            cmd = v * inv_fs if powered else 0.0
-            cmd = 1.0 if cmd > 1.0 else (-1.0 if cmd < -1.0 else cmd)
+            # 1. valve amplifier (off without power enable: the spool springs to centre), null
+            # bias, hysteresis (a play on the command), spool dynamics with a rate limit,
+            # saturation at full stroke, overlap
+            if powered:
+                cmd = v * inv_fs + bias
+                cmd = 1.0 if cmd > 1.0 else (-1.0 if cmd < -1.0 else cmd)
+                y = hy_a[j]
+                if cmd > y + half_hys:
+                    y = cmd - half_hys
+                elif cmd < y - half_hys:
+                    y = cmd + half_hys
+                hy_a[j] = y
+                cmd = y
+            else:
+                cmd = 0.0
+                hy_a[j] = 0.0
             x = spool[j]
             xr = rate[j]
             x_new = av00 * x + av01 * xr + bv0 * cmd
             xr = av10 * x + av11 * xr + bv1 * cmd
+            if rate_max > 0.0:
+                step_max = rate_max * dt
+                if x_new > x + step_max:
+                    x_new = x + step_max
+                elif x_new < x - step_max:
+                    x_new = x - step_max
+                xr = rate_max if xr > rate_max else (-rate_max if xr < -rate_max else xr)
             x = 1.0 if x_new > 1.0 else (-1.0 if x_new < -1.0 else x_new)
             spool[j] = x
             rate[j] = xr

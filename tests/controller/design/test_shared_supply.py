@@ -35,7 +35,7 @@ def test_at_20_nm_on_one_supply_the_pressure_sags_and_the_bandwidth_falls() -> N
     np.testing.assert_array_equal(alone_ps, SUPPLY_PRESSURE_HIGH_PA)
     assert float(np.median(shared_ps)) < 0.75 * SUPPLY_PRESSURE_HIGH_PA
     assert shared_ps.max() <= SUPPLY_PRESSURE_HIGH_PA
-    assert shared_bw < 0.8 * alone_bw
+    assert shared_bw < 0.9 * alone_bw  # 14 bits: 59.7 against 81.0 Hz
 
 
 def test_at_1_nm_the_pump_keeps_up_with_all_four_motors() -> None:

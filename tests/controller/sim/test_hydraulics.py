@@ -237,10 +237,20 @@ def test_breakaway_level_is_the_parameter() -> None:
     np.testing.assert_array_equal(angles, 0.0)
 
 
-def test_the_compiled_step_equals_the_python_reference_bit_for_bit() -> None:
+@pytest.mark.parametrize(
+    "params",
+    [
+        HydraulicParams(),
+        HydraulicParams(valve_null_bias=0.02, valve_hysteresis=0.03, daq_output_delay_ticks=0),
+    ],
+    ids=["defaults", "bias-hysteresis-no-latch"],
+)
+def test_the_compiled_step_equals_the_python_reference_bit_for_bit(
+    params: HydraulicParams,
+) -> None:
     """_motor_kernel (numba) and _step_python do the same arithmetic: identical states over
     saturating commands, stick-slip, power cuts and a supply pressure change."""
-    a, b = HydraulicMotors(), HydraulicMotors()
+    a, b = HydraulicMotors(params), HydraulicMotors(params)
     rng = np.random.default_rng(3)
     q, qd = np.zeros(4), np.zeros(4)
     for i in range(6000):
@@ -356,3 +366,74 @@ def test_a_command_reaches_the_spool_after_the_daq_latch(delay_ticks: int) -> No
 def test_a_daq_delay_other_than_0_or_1_tick_is_refused() -> None:
     with pytest.raises(ValueError, match=r"daq_output_delay_ticks 2: allowed are 0"):
         HydraulicMotors(HydraulicParams(daq_output_delay_ticks=2))
+
+
+# ------------------------------------------------- the valve's rate limit, bias, hysteresis
+
+
+def _spool_after(motors: HydraulicMotors, commands_v: list[float]) -> list[float]:
+    """Joint 1's spool position after each of ``commands_v`` (the same on every joint)."""
+    out = []
+    for v in commands_v:
+        motors.step(np.full(N_JOINTS, v), ZERO, ZERO)
+        out.append(float(motors.spool[0]))
+    return out
+
+
+def test_the_spool_moves_no_faster_than_its_rate_limit() -> None:
+    limited = HydraulicParams(valve_max_spool_rate_per_s=500.0, daq_output_delay_ticks=0)
+    free = HydraulicParams(valve_max_spool_rate_per_s=0.0, daq_output_delay_ticks=0)
+    full = [2.0 * limited.valve_full_scale_v] * 10
+    x_lim = np.array(_spool_after(HydraulicMotors(limited, shared_supply=False), full))
+    x_free = np.array(_spool_after(HydraulicMotors(free, shared_supply=False), full))
+    steps = np.diff(np.concatenate([[0.0], x_lim]))
+    assert steps.max() <= 500.0 * DT_S + 1e-12
+    assert steps[0] == pytest.approx(0.5)  # the limit binds on a full-stroke step
+    assert x_free[0] > 0.5  # the 300 Hz spool alone is faster
+    assert x_lim[-1] == pytest.approx(1.0, abs=0.01)  # and still gets to full stroke
+
+
+def test_the_default_rate_limit_leaves_a_small_step_to_the_spools_dynamics() -> None:
+    p = HydraulicParams(daq_output_delay_ticks=0)
+    assert p.valve_max_spool_rate_per_s == 800.0
+    small = [0.1 * p.valve_full_scale_v] * 5
+    x_def = _spool_after(HydraulicMotors(p, shared_supply=False), small)
+    x_free = _spool_after(
+        HydraulicMotors(HydraulicParams(valve_max_spool_rate_per_s=0.0, daq_output_delay_ticks=0)),
+        small,
+    )
+    np.testing.assert_array_equal(x_def, x_free)
+
+
+def test_the_null_bias_opens_the_valve_at_zero_command_only_while_powered() -> None:
+    p = HydraulicParams(valve_null_bias=0.02, dac_lsb_v=0.0)
+    motors = HydraulicMotors(p, shared_supply=False)
+    x = _spool_after(motors, [0.0] * 50)
+    assert x[-1] == pytest.approx(0.02, rel=1e-6)
+    assert motors.valve_flow_m3_s[0] > 0.0  # oil flows with no command
+    motors.powered = False
+    x = _spool_after(motors, [0.0] * 50)
+    assert abs(x[-1]) < 1e-9
+    assert np.abs(motors.valve_flow_m3_s).max() < 1e-12  # the spring-centred spool
+
+
+def test_hysteresis_puts_the_spool_behind_the_command_by_half_the_width() -> None:
+    width = 0.04
+    p = HydraulicParams(valve_hysteresis=width, dac_lsb_v=0.0, daq_output_delay_ticks=0)
+    fs = p.valve_full_scale_v
+    motors = HydraulicMotors(p, shared_supply=False)
+    # slow up to 30 % of stroke and down to -30 %, reading the spool at +/-10 % both ways
+    up = list(np.linspace(0.0, 0.3, 600) * fs)
+    down = list(np.linspace(0.3, -0.3, 1200) * fs)
+    x_up = _spool_after(motors, up)
+    x_down = _spool_after(motors, down)
+    at_up = x_up[int(np.argmin(np.abs(np.array(up) - 0.1 * fs)))]
+    at_down = x_down[int(np.argmin(np.abs(np.array(down) - 0.1 * fs)))]
+    assert at_up == pytest.approx(0.1 - width / 2, abs=2e-3)
+    assert at_down == pytest.approx(0.1 + width / 2, abs=2e-3)
+    # a command reversal smaller than the play leaves the spool where it is
+    held = _spool_after(motors, [float(down[-1]) + 0.4 * width * fs] * 100)
+    assert held[-1] == pytest.approx(-0.3 + width / 2, abs=1e-6)
+    motors.powered = False
+    _spool_after(motors, [0.0] * 5)
+    np.testing.assert_array_equal(motors.valve_hysteresis_out, 0.0)
