@@ -54,6 +54,95 @@ _ST_SPOOL, _ST_RATE, _ST_HF, _ST_HR, _ST_PL, _ST_TH, _ST_W, _ST_TAU, _ST_QV, _ST
 
 
 @numba.njit(cache=True, nogil=True)
+def _line_and_motor(
+    state: np.ndarray,
+    line: np.ndarray,
+    j: int,
+    opening: float,
+    ps: float,
+    lim: float,
+    q: float,
+    qd: float,
+    ks: float,
+    coef: np.ndarray,
+    lcoef: np.ndarray,
+) -> tuple[float, float]:
+    """The hose as a lumped-segment transmission line and the motor, for joint ``j``, over one
+    tick in ``lcoef[1]`` substeps (the line's waves are far faster than the tick).
+
+    ``line`` holds, per joint, the pressures of nodes 0 .. n-1 (node 0 at the valve; node n
+    is the motor's chambers, ``state[_ST_PL]``) and then the flows of the n segments. Each
+    segment is an inertance and a laminar resistance between two nodes, each node a compliance
+    (symplectic Euler: flows from the pressures, then pressures from the new flows). The valve
+    meters against node 0's pressure; the motor is the stick-slip motor of :func:`_motor_kernel`
+    on node n. Returns the supply draw and its pressure derivative, averaged over the tick.
+    """
+    kv, d, cl = coef[13], coef[14], coef[16]
+    f_break, f_coul, f_visc, dt = coef[17], coef[18], coef[19], coef[20]
+    n = int(lcoef[0])
+    nsub = int(lcoef[1])
+    h_over_l, r_over_l, c_end, c_mid, c_last = lcoef[2], lcoef[3], lcoef[4], lcoef[5], lcoef[6]
+    h = dt / nsub
+    pl = state[_ST_PL, j]
+    theta = state[_ST_TH, j]
+    w = state[_ST_W, j]
+    draw = 0.0
+    conductance = 0.0
+    q_valve = 0.0
+    q_motor = 0.0
+    tau_s = ks * (theta - q)
+    for _ in range(nsub):
+        p0 = line[0, j]
+        if opening > 0.0:
+            drop = ps - p0
+        elif opening < 0.0:
+            drop = ps + p0
+        else:
+            drop = 0.0
+        if drop > 0.0:
+            root = math.sqrt(drop)
+            q_valve = kv * opening * root
+            draw += abs(q_valve)
+            conductance += 0.5 * kv * abs(opening) / root
+        else:
+            q_valve = 0.0
+        for i in range(n):
+            p_up = line[i, j]
+            p_down = line[i + 1, j] if i + 1 < n else pl
+            line[n + i, j] = (line[n + i, j] + h_over_l * (p_up - p_down)) / (1.0 + h * r_over_l)
+        p_new = line[0, j] + h / c_end * (q_valve - line[n, j])
+        line[0, j] = lim if p_new > lim else (-lim if p_new < -lim else p_new)
+        for i in range(1, n):
+            p_new = line[i, j] + h / c_mid * (line[n + i - 1, j] - line[n + i, j])
+            line[i, j] = lim if p_new > lim else (-lim if p_new < -lim else p_new)
+        q_motor = line[2 * n - 1, j]
+        drive = d * pl - ks * (theta - q)
+        c_ks = c_last * ks / d
+        w_slide = (q_motor - cl * pl + c_ks * qd) / (d + c_ks)
+        if w != 0.0:
+            slide = (w_slide > 0.0) == (w > 0.0) and w_slide != 0.0
+        else:
+            slide = abs(drive) > f_break and (w_slide > 0.0) == (drive > 0.0)
+        if slide:
+            w = w_slide
+            theta += w * h
+            tau_s = ks * (theta - q)
+            pl = (tau_s + math.copysign(f_coul, w) + f_visc * w) / d
+        else:
+            w = 0.0
+            tau_s = ks * (theta - q)
+            pl += h / c_last * (q_motor - cl * pl)
+        pl = lim if pl > lim else (-lim if pl < -lim else pl)
+    state[_ST_QV, j] = q_valve
+    state[_ST_HF, j] = q_motor
+    state[_ST_PL, j] = pl
+    state[_ST_TH, j] = theta
+    state[_ST_W, j] = w
+    state[_ST_TAU, j] = tau_s
+    return draw / nsub, conductance / nsub
+
+
+@numba.njit(cache=True, nogil=True)
 def _motor_kernel(
     state: np.ndarray,
     delay: np.ndarray,
@@ -67,9 +156,13 @@ def _motor_kernel(
     lim: float,
     coef: np.ndarray,
     ks_arr: np.ndarray,
+    line: np.ndarray,
+    lcoef: np.ndarray,
 ) -> tuple[float, float]:
     """One tick of the four motors in place on ``state`` (rows as STATE_ROWS); the same
-    arithmetic as :meth:`HydraulicMotors._step_python`, compiled.
+    arithmetic as :meth:`HydraulicMotors._step_python`, compiled. With ``lcoef[0] > 0`` the
+    hose is a transmission line (:func:`_line_and_motor`; ``line`` its state), which only
+    this compiled kernel implements.
 
     ``ps`` is the supply pressure at the valves this tick, ``lim`` the bound of the load
     pressure (the pump's setting). Returns the flow drawn from the supply (m^3/s) and its
@@ -82,6 +175,7 @@ def _motor_kernel(
     f_break, f_coul, f_visc, dt, inv_fs = coef[17], coef[18], coef[19], coef[20], coef[21]
     lsb, dac_max, latch = coef[22], coef[23], coef[24] > 0.0
     bias, half_hys, rate_max = coef[25], coef[26], coef[27]
+    line_mode = lcoef[0] > 0.0
     draw = 0.0
     conductance = 0.0
     for j in range(cmds.shape[0]):
@@ -125,6 +219,13 @@ def _motor_kernel(
             opening = math.copysign(ax / (1.0 - ov), x) if ax > 0.0 else 0.0
         else:
             opening = x
+        if line_mode:
+            dj, gj = _line_and_motor(
+                state, line, j, opening, ps, lim, qs[j], qds[j], ks_arr[j], coef, lcoef
+            )
+            draw += dj
+            conductance += gj
+            continue
         pl = state[_ST_PL, j]
         if opening > 0.0:
             drop = ps - pl
@@ -204,6 +305,26 @@ class HydraulicParams:
     hose_delay_s: float = 0.001
     hose_bandwidth_hz: float = 250.0
     hose_damping: float = 0.5
+    # "lumped": the hose is the transport delay and line lag above, and its oil the chamber
+    # compliance below. "line": the hose as a transmission line from its own dimensions
+    # (hose_* and oil_* below; docs/plant.md, "The hose as a transmission line"); the delay,
+    # the lag and the chamber compliance above are then not used.
+    hose_model: str = "lumped"
+    hose_length_m: float = 4.0
+    hose_inner_diameter_m: float = 0.008
+    # The effective bulk modulus of oil and hose wall (Pa); None: the value at which the two
+    # hoses hold the lumped model's chamber compliance (less the motor's own).
+    hose_bulk_modulus_pa: float | None = None
+    hose_segments: int = 8
+    hose_substeps: int = 10
+    # A factor on the line's laminar (steady-flow) resistance: above 1 it stands for what the
+    # line lacks, the unsteady friction and the hose wall's damping, which grow with frequency.
+    hose_friction_factor: float = 1.0
+    oil_density_kg_m3: float = 870.0
+    # ISO VG 32 hydraulic oil at 40 deg C (32 mm^2/s x 870 kg/m^3).
+    oil_viscosity_pa_s: float = 0.028
+    # The motor's own chambers: about 10 ml a side of oil at 1.4 GPa, V / (4 beta).
+    motor_chamber_compliance_m3_per_pa: float = 2.0e-5 / (4.0 * 1.4e9)
     # Oil volume on both sides (hose + chamber) over four times the effective bulk modulus.
     chamber_compliance_m3_per_pa: float = 1.5e-13
     leakage_m3_s_per_pa: float = 2.0e-13
@@ -279,6 +400,7 @@ class HydraulicMotors:
         self.k_spring = np.asarray(p.spring_stiffness_nm_per_rad, dtype=float)
         if self.k_spring.shape != (N_JOINTS,):
             raise ValueError("spring_stiffness_nm_per_rad needs one value per joint (4)")
+        self._lcoef, self._line = self._line_setup(p, dt_s)
         if p.daq_output_delay_ticks not in (0, 1):
             raise ValueError(
                 f"daq_output_delay_ticks {p.daq_output_delay_ticks!r}: allowed are 0 (at once) "
@@ -373,6 +495,66 @@ class HydraulicMotors:
         self.spring_torque_list = [0.0] * N_JOINTS
         self.supply_pressure_pa = self.supply_setting_pa
         self.supply_draw_m3_s = 0.0
+        self._line[:] = 0.0
+
+    @staticmethod
+    def _line_setup(p: HydraulicParams, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The transmission line's coefficients and its state array (docs/plant.md)."""
+        if p.hose_model == "lumped":
+            return np.zeros(7), np.zeros((1, N_JOINTS))
+        if p.hose_model != "line":
+            raise ValueError(f"hose_model {p.hose_model!r}: allowed are 'lumped' and 'line'")
+        n, nsub = p.hose_segments, p.hose_substeps
+        if not (isinstance(n, int) and 2 <= n <= 64):
+            raise ValueError(f"hose_segments {n!r}: allowed is a whole number from 2 to 64")
+        if not (isinstance(nsub, int) and 1 <= nsub <= 200):
+            raise ValueError(f"hose_substeps {nsub!r}: allowed is a whole number from 1 to 200")
+        area = math.pi * p.hose_inner_diameter_m**2 / 4.0
+        seg = p.hose_length_m / n
+        beta = p.hose_bulk_modulus_pa or HydraulicMotors.equivalent_bulk_modulus_pa(p)
+        # The load flow goes out through one hose and back through the other, driven by the
+        # load pressure: per segment twice one hose's inertance and resistance, half its
+        # compliance.
+        inertance = 2.0 * p.oil_density_kg_m3 * seg / area
+        laminar = 2.0 * 128.0 * p.oil_viscosity_pa_s * seg / (math.pi * p.hose_inner_diameter_m**4)
+        resistance = laminar * p.hose_friction_factor
+        c_seg = area * seg / (2.0 * beta)
+        h = dt_s / nsub
+        lcoef = np.array(
+            [
+                float(n),
+                float(nsub),
+                h / inertance,
+                resistance / inertance,
+                0.5 * c_seg,
+                c_seg,
+                0.5 * c_seg + p.motor_chamber_compliance_m3_per_pa,
+            ]
+        )
+        return lcoef, np.zeros((2 * n, N_JOINTS))
+
+    @staticmethod
+    def equivalent_bulk_modulus_pa(p: HydraulicParams) -> float:
+        """The effective bulk modulus at which the two hoses of ``p`` hold the lumped model's
+        chamber compliance less the motor's own: ``beta = A L / (2 (Ct - C_motor))``."""
+        area = math.pi * p.hose_inner_diameter_m**2 / 4.0
+        held = p.chamber_compliance_m3_per_pa - p.motor_chamber_compliance_m3_per_pa
+        return area * p.hose_length_m / (2.0 * held)
+
+    @property
+    def line_pressures_pa(self) -> np.ndarray:
+        """The transmission line's node pressures, valve end first ((n, 4) view; (0, 4) for
+        the lumped hose); the motor's node is :attr:`load_pressure_pa`."""
+        n = int(self._lcoef[0])
+        return self._line[:n]
+
+    def set_load_pressure(self, load_pressure_pa: np.ndarray) -> None:
+        """Hold the oil at rest at ``load_pressure_pa`` (the line's every node too)."""
+        self.load_pressure_pa[:] = load_pressure_pa
+        n = int(self._lcoef[0])
+        if n:
+            self._line[:n] = self.load_pressure_pa
+            self._line[n:] = 0.0
 
     def set_supply_pressure(self, pressure_pa: float) -> None:
         """Change the pump unit's setting (Section II-F: high or low, Pa).
@@ -432,6 +614,8 @@ class HydraulicMotors:
             max(self.supply_setting_pa, 1.0),
             self._coef,
             self._ks_arr,
+            self._line,
+            self._lcoef,
         )
         self._update_supply(draw, conductance)
         self.spring_torque_list[:] = self.spring_torque_nm.tolist()
@@ -446,8 +630,11 @@ class HydraulicMotors:
 
         ``joint_angle_rad`` and ``joint_velocity`` (rad/s) are the link side of the springs at the
         start of the tick. The update is written per joint in plain floats: for four joints
-        that is several times faster than numpy's per-call overhead on (4,) arrays.
+        that is several times faster than numpy's per-call overhead on (4,) arrays. The
+        transmission-line hose is only compiled (its substeps would make this far too slow).
         """
+        if self._lcoef[0] > 0:
+            raise NotImplementedError("the Python reference covers the lumped hose only")
         p = self.p
         dt = self.dt_s
         inv_fs = 1.0 / p.valve_full_scale_v

@@ -214,7 +214,7 @@ class SimBackend:
     def _prestress(self) -> None:
         g = self.model.gravity(self.q)
         self.motors.motor_angle_rad[:] = self.q + g / self.motors.k_spring
-        self.motors.load_pressure_pa[:] = g / self.motors.p.displacement_m3_per_rad
+        self.motors.set_load_pressure(g / self.motors.p.displacement_m3_per_rad)
         self.tau_spring_nm[:] = g
 
     def attach_arm(self, model: ExoModel) -> None:

@@ -8,6 +8,7 @@ no flow without power, and stick-slip of the motor.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -437,3 +438,114 @@ def test_hysteresis_puts_the_spool_behind_the_command_by_half_the_width() -> Non
     motors.powered = False
     _spool_after(motors, [0.0] * 5)
     np.testing.assert_array_equal(motors.valve_hysteresis_out, 0.0)
+
+
+# ------------------------------------------------------ the hose as a transmission line
+
+
+def _line(diameter_m: float = 0.008, **kw: object) -> HydraulicParams:
+    return HydraulicParams(
+        hose_model="line", hose_inner_diameter_m=diameter_m, daq_output_delay_ticks=0, **kw
+    )
+
+
+@pytest.mark.parametrize("diameter_m", [0.006, 0.010])
+def test_a_valve_step_reaches_the_motor_after_the_hose_wave_travel_time(
+    diameter_m: float,
+) -> None:
+    p = _line(diameter_m)
+    beta = HydraulicMotors.equivalent_bulk_modulus_pa(p)
+    travel_s = p.hose_length_m / math.sqrt(beta / p.oil_density_kg_m3)
+    motors = HydraulicMotors(p, shared_supply=False)
+    valve, motor = [], []
+    for _ in range(30):
+        motors.step(np.full(N_JOINTS, 0.3), ZERO, ZERO)
+        valve.append(motors.valve_flow_m3_s[0])
+        motor.append(motors.hose_flow[0])
+    half = 0.5 * valve[-1]
+    first_valve = next(i for i, q in enumerate(valve) if q > half)
+    first_motor = next(i for i, q in enumerate(motor) if q > half)
+    assert (first_motor - first_valve) * DT_S == pytest.approx(travel_s, abs=1.5 * DT_S)
+    # the lumped model's compliance, spread along the hose: the 6 mm hose's round trip is the
+    # paper's "approximately 12 ms" (docs/plant.md)
+    if diameter_m == 0.006:
+        assert 2 * travel_s == pytest.approx(0.012, abs=0.0005)
+
+
+def test_the_line_holds_the_lumped_models_compliance() -> None:
+    p = _line(0.008)
+    beta = HydraulicMotors.equivalent_bulk_modulus_pa(p)
+    area = math.pi * 0.008**2 / 4
+    line_c = area * p.hose_length_m / (2 * beta) + p.motor_chamber_compliance_m3_per_pa
+    assert line_c == pytest.approx(p.chamber_compliance_m3_per_pa, rel=1e-12)
+    assert 0.3e9 < beta < 1.5e9  # a compliant hose's, under oil's 1.4-1.8 GPa
+
+
+def test_steady_flow_drops_the_pressure_along_the_line_by_its_laminar_resistance() -> None:
+    # The motor held by its friction; the oil flows on through a wide cross-port leak.
+    p = _line(0.010, leakage_m3_s_per_pa=1e-10, breakaway_friction_nm=1e9, coulomb_friction_nm=1e9)
+    motors = HydraulicMotors(p, shared_supply=False)
+    command = np.full(N_JOINTS, 0.2 * p.valve_full_scale_v)
+    for _ in range(600):
+        motors.step(command, ZERO, ZERO)
+    flow = motors.hose_flow[0]
+    assert flow > 0.1 * p.valve_max_flow_m3_s
+    assert motors.valve_flow_m3_s[0] == pytest.approx(flow, rel=1e-6)  # steady
+    assert flow == pytest.approx(p.leakage_m3_s_per_pa * motors.load_pressure_pa[0], rel=1e-6)
+    r_total = 2 * 128 * p.oil_viscosity_pa_s * p.hose_length_m / (math.pi * 0.010**4)
+    drops = np.diff(np.append(motors.line_pressures_pa[:, 0], motors.load_pressure_pa[0]))
+    # every segment drops its share of the laminar resistance times the flow
+    np.testing.assert_allclose(-drops, r_total / p.hose_segments * flow, rtol=1e-6)
+
+
+def test_the_line_settles_to_one_pressure_and_the_spring_law_holds() -> None:
+    p = _line(0.008, leakage_m3_s_per_pa=0.0)
+    motors = HydraulicMotors(p, shared_supply=False)
+    q_link = np.array([0.10, -0.20, 0.30, 0.05])
+    motors.reset(q_link)
+    for k in range(100):
+        cmd = 0.05 * math.sin(2 * math.pi * 5.0 * k * DT_S) * np.array([1.0, -1.0, 0.7, 0.4])
+        motors.step(cmd, q_link, ZERO)
+    for _ in range(3000):
+        motors.step(ZERO, q_link, ZERO)
+    tau = motors.spring_torque_nm
+    np.testing.assert_allclose(
+        tau, device.SPRING_STIFFNESS_NM_PER_RAD * (motors.motor_angle_rad - q_link), rtol=1e-12
+    )
+    assert np.all(np.abs(tau) > 0.5)
+    pl = motors.load_pressure_pa
+    np.testing.assert_allclose(motors.line_pressures_pa, np.broadcast_to(pl, (8, 4)), rtol=1e-3)
+
+
+def test_holding_a_pressure_sets_every_node_of_the_line() -> None:
+    motors = HydraulicMotors(_line(leakage_m3_s_per_pa=0.0))
+    held = np.array([1e6, -2e6, 0.5e6, 0.0])
+    # the springs wound up to balance it, as SimBackend prestresses the motors
+    motors.motor_angle_rad[:] = held * motors.p.displacement_m3_per_rad / motors.k_spring
+    motors.set_load_pressure(held)
+    np.testing.assert_array_equal(motors.load_pressure_pa, held)
+    np.testing.assert_array_equal(motors.line_pressures_pa, np.broadcast_to(held, (8, 4)))
+    for _ in range(10):  # at rest it stays there: nothing flows
+        motors.step(ZERO, ZERO, ZERO)
+    np.testing.assert_allclose(motors.line_pressures_pa, np.broadcast_to(held, (8, 4)), atol=1.0)
+    np.testing.assert_allclose(motors.load_pressure_pa, held, atol=1.0)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("hose_model", "pipe", "hose_model 'pipe': allowed are 'lumped' and 'line'"),
+        ("hose_segments", 1, "hose_segments 1: allowed is a whole number from 2 to 64"),
+        ("hose_substeps", 0, "hose_substeps 0: allowed is a whole number from 1 to 200"),
+    ],
+)
+def test_a_bad_hose_setting_is_refused_by_name(field: str, value: object, message: str) -> None:
+    kw: dict[str, object] = {"hose_model": "line", field: value}
+    with pytest.raises(ValueError, match=re.escape(message)):
+        HydraulicMotors(HydraulicParams(**kw))  # type: ignore[arg-type]
+
+
+def test_the_python_reference_says_it_covers_the_lumped_hose_only() -> None:
+    motors = HydraulicMotors(_line())
+    with pytest.raises(NotImplementedError, match="lumped hose only"):
+        motors._step_python(ZERO, ZERO, ZERO)
