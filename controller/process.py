@@ -27,6 +27,7 @@ from controller.control.torque_loop import SmithPredictorDesign
 from controller.rt.runtime import (
     DEFAULT_FOREARM_M,
     DEFAULT_UPPER_ARM_M,
+    SIM_SUPPLY_PA,
     ControllerProcess,
     RuntimeOptions,
 )
@@ -53,7 +54,9 @@ def backend_factory(
             from controller.sim.simulator import SimBackend
 
             plant = ExoModel(DEFAULT_UPPER_ARM_M, DEFAULT_FOREARM_M)
-            return SimBackend(plant, q0_rad=np.array(options.start_pose_rad))
+            backend = SimBackend(plant, q0_rad=np.array(options.start_pose_rad))
+            backend.motors.set_supply_pressure(SIM_SUPPLY_PA[options.sim_supply])
+            return backend
 
         return make_sim
 

@@ -423,6 +423,12 @@ def _add_controller_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="server heartbeat timeout, s, simulated backend only (default 0.1; at most 1)",
     )
+    p.add_argument(
+        "--sim-supply",
+        choices=["high", "low"],
+        default=None,
+        help="the simulated pump unit's setting: high 8 MPa (default) or low 3.5 MPa",
+    )
     p.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="print the final report as JSON")
 
@@ -464,6 +470,8 @@ def _runtime_options(args: argparse.Namespace, station: str, **extra: Any) -> An
         kwargs["sim_overrun_streak"] = args.sim_overrun_streak
     if getattr(args, "sim_heartbeat_timeout", None) is not None:
         kwargs["sim_heartbeat_timeout_s"] = args.sim_heartbeat_timeout
+    if getattr(args, "sim_supply", None) is not None:
+        kwargs["sim_supply"] = args.sim_supply
     return RuntimeOptions(**kwargs)
 
 

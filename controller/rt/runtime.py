@@ -77,7 +77,14 @@ from controller.control.safety import SafetyLimits, SafetyState
 from controller.control.station import CHANNELS, ProgramSource, Station
 from controller.control.tick import TABLE_IV_GAINS, Controller
 from controller.control.torque_loop import SmithPredictorDesign
-from controller.device import N_JOINTS, RATE_HZ, ROM_MAX_RAD, ROM_MIN_RAD
+from controller.device import (
+    N_JOINTS,
+    RATE_HZ,
+    ROM_MAX_RAD,
+    ROM_MIN_RAD,
+    SUPPLY_PRESSURE_HIGH_PA,
+    SUPPLY_PRESSURE_LOW_PA,
+)
 from controller.rt.link import ControllerLink, check_station
 from controller.rt.pacing import (
     DEFAULT_PACING,
@@ -113,6 +120,9 @@ logger = logging.getLogger(__name__)
 PERIOD_NS = 1_000_000_000 // RATE_HZ
 #: A tick that starts more than this after its deadline is late (a missed deadline), ns.
 LATE_THRESHOLD_NS = 1_000_000
+#: The simulated pump unit's settings (``limpact controller --sim-supply``), Pa.
+SIM_SUPPLY_PA = {"high": SUPPLY_PRESSURE_HIGH_PA, "low": SUPPLY_PRESSURE_LOW_PA}
+
 #: The backends ``limpact controller --backend`` accepts.
 BACKENDS = ("sim", "daq")
 #: Where the simulated arm starts, rad (q1..q4): resting in the support linkage at 10 degrees
@@ -241,6 +251,10 @@ class RuntimeOptions:
         simulated backend only (1-1000; default the safety layer's 20). The simulated plant
         waits for a stalled loop, so a stall endangers nobody there; tests of the trial flow on
         a noisy shared VM raise it. Refused with the DAQ backend: a real arm does not wait.
+    sim_supply : str
+        The simulated pump unit's setting, ``"high"`` (8 MPa, the default) or ``"low"``
+        (3.5 MPa, the setting Section II-F uses while a subject is strapped in). On hardware the
+        setting is the pump unit's own switch, so anything but the default is refused there.
     """
 
     station: str
@@ -255,9 +269,19 @@ class RuntimeOptions:
     start_pose_rad: tuple[float, ...] = SIM_START_POSE_RAD
     sim_overrun_streak: int | None = None
     sim_heartbeat_timeout_s: float | None = None
+    sim_supply: str = "high"
 
     def __post_init__(self) -> None:
         check_station(self.station)
+        if self.sim_supply not in SIM_SUPPLY_PA:
+            raise ValueError(
+                f"sim_supply {self.sim_supply!r} is unknown; allowed: {', '.join(SIM_SUPPLY_PA)}"
+            )
+        if self.sim_supply != "high" and self.backend != "sim":
+            raise ValueError(
+                f"sim_supply {self.sim_supply!r} is not allowed with backend {self.backend!r}; "
+                "on hardware the supply setting is the pump unit's own switch"
+            )
         if self.sim_heartbeat_timeout_s is not None:
             if self.backend != "sim":
                 raise ValueError(

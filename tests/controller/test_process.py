@@ -147,3 +147,33 @@ def test_limpact_controller_refuses_a_missing_design_in_one_line(tmp_path: Path)
         f"limpact: error: torque-loop design '{tmp_path / 'missing.json'}' cannot be read: "
         "No such file or directory"
     ]
+
+
+@pytest.mark.parametrize(("setting", "pressure_pa"), [("high", 8.0e6), ("low", 3.5e6)])
+def test_the_simulated_pump_runs_at_the_chosen_setting(setting: str, pressure_pa: float) -> None:
+    from controller.backend import SensorFrame
+    from controller.process import backend_factory
+
+    backend = backend_factory(RuntimeOptions(station="s", sim_supply=setting))()
+    frame = SensorFrame()
+    backend.read(frame)
+    assert frame.supply_pressure_pa == pressure_pa
+
+
+def test_the_default_simulated_pump_is_at_the_high_setting() -> None:
+    assert RuntimeOptions(station="s").sim_supply == "high"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"sim_supply": "medium"}, "sim_supply 'medium' is unknown; allowed: high, low"),
+        (
+            {"sim_supply": "low", "backend": "daq", "daq_config": "x.toml"},
+            "sim_supply 'low' is not allowed with backend 'daq'",
+        ),
+    ],
+)
+def test_a_bad_simulated_supply_setting_is_refused(kwargs: dict[str, str], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        RuntimeOptions(station="s", **kwargs)  # type: ignore[arg-type]
