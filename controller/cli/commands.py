@@ -246,8 +246,8 @@ def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
         action="append",
         metavar="NAME",
         help="a plant parameter (repeatable; default all): motor_friction, link_coulomb, "
-        "link_damping, valve_max_flow, valve_bandwidth, hose_delay, hose_bandwidth, "
-        "chamber_compliance, leakage, spring_stiffness, supply_pressure",
+        "link_damping, valve_max_flow, valve_bandwidth, valve_rate_limit, hose_delay, "
+        "hose_bandwidth, chamber_compliance, leakage, spring_stiffness, supply_pressure",
     )
     p.add_argument(
         "--metric",

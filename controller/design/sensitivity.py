@@ -153,6 +153,11 @@ PARAMETERS: tuple[Parameter, ...] = (
         _hydraulic(valve_bandwidth_hz=lambda p, s: p.valve_bandwidth_hz * s),
     ),
     Parameter(
+        "valve_rate_limit",
+        "servo valve spool rate limit (800 full strokes/s)",
+        _hydraulic(valve_max_spool_rate_per_s=lambda p, s: p.valve_max_spool_rate_per_s * s),
+    ),
+    Parameter(
         "hose_delay",
         "hose transport delay (1 ms; whole ticks only)",
         _hydraulic(hose_delay_s=lambda p, s: p.hose_delay_s * s),
