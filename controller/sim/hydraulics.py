@@ -54,6 +54,49 @@ _ST_SPOOL, _ST_RATE, _ST_HF, _ST_HR, _ST_PL, _ST_TH, _ST_W, _ST_TAU, _ST_QV, _ST
 
 
 @numba.njit(cache=True, nogil=True)
+def _motor_step(
+    pl: float,
+    theta: float,
+    w: float,
+    q: float,
+    qd: float,
+    q_motor: float,
+    ks: float,
+    ct: float,
+    dt: float,
+    lim: float,
+    coef: np.ndarray,
+) -> tuple[float, float, float, float]:
+    """The massless vane motor with stick-slip friction on its chambers, over ``dt``.
+
+    ``pl`` the load pressure, ``theta`` and ``w`` the motor's angle and velocity, ``q``/``qd``
+    the link side of the spring, ``q_motor`` the flow into the chambers, ``ct`` their
+    compliance. Returns the new ``(pl, theta, w, tau_spring)``; the same arithmetic as
+    :meth:`HydraulicMotors._step_python`'s step 4/5.
+    """
+    d, cl = coef[14], coef[16]
+    f_break, f_coul, f_visc = coef[17], coef[18], coef[19]
+    drive = d * pl - ks * (theta - q)
+    c_ks = ct * ks / d
+    w_slide = (q_motor - cl * pl + c_ks * qd) / (d + c_ks)
+    if w != 0.0:
+        slide = (w_slide > 0.0) == (w > 0.0) and w_slide != 0.0
+    else:
+        slide = abs(drive) > f_break and (w_slide > 0.0) == (drive > 0.0)
+    if slide:
+        w = w_slide
+        theta += w * dt
+        tau_s = ks * (theta - q)
+        pl = (tau_s + math.copysign(f_coul, w) + f_visc * w) / d
+    else:
+        w = 0.0
+        tau_s = ks * (theta - q)
+        pl += dt / ct * (q_motor - cl * pl)
+    pl = lim if pl > lim else (-lim if pl < -lim else pl)
+    return pl, theta, w, tau_s
+
+
+@numba.njit(cache=True, nogil=True)
 def _line_and_motor(
     state: np.ndarray,
     line: np.ndarray,
@@ -77,8 +120,8 @@ def _line_and_motor(
     meters against node 0's pressure; the motor is the stick-slip motor of :func:`_motor_kernel`
     on node n. Returns the supply draw and its pressure derivative, averaged over the tick.
     """
-    kv, d, cl = coef[13], coef[14], coef[16]
-    f_break, f_coul, f_visc, dt = coef[17], coef[18], coef[19], coef[20]
+    kv = coef[13]
+    dt = coef[20]
     n = int(lcoef[0])
     nsub = int(lcoef[1])
     h_over_l, r_over_l, c_end, c_mid, c_last = lcoef[2], lcoef[3], lcoef[4], lcoef[5], lcoef[6]
@@ -116,23 +159,7 @@ def _line_and_motor(
             p_new = line[i, j] + h / c_mid * (line[n + i - 1, j] - line[n + i, j])
             line[i, j] = lim if p_new > lim else (-lim if p_new < -lim else p_new)
         q_motor = line[2 * n - 1, j]
-        drive = d * pl - ks * (theta - q)
-        c_ks = c_last * ks / d
-        w_slide = (q_motor - cl * pl + c_ks * qd) / (d + c_ks)
-        if w != 0.0:
-            slide = (w_slide > 0.0) == (w > 0.0) and w_slide != 0.0
-        else:
-            slide = abs(drive) > f_break and (w_slide > 0.0) == (drive > 0.0)
-        if slide:
-            w = w_slide
-            theta += w * h
-            tau_s = ks * (theta - q)
-            pl = (tau_s + math.copysign(f_coul, w) + f_visc * w) / d
-        else:
-            w = 0.0
-            tau_s = ks * (theta - q)
-            pl += h / c_last * (q_motor - cl * pl)
-        pl = lim if pl > lim else (-lim if pl < -lim else pl)
+        pl, theta, w, tau_s = _motor_step(pl, theta, w, q, qd, q_motor, ks, c_last, h, lim, coef)
     state[_ST_QV, j] = q_valve
     state[_ST_HF, j] = q_motor
     state[_ST_PL, j] = pl
@@ -171,8 +198,8 @@ def _motor_kernel(
     bv0, bv1 = coef[4], coef[5]
     ah00, ah01, ah10, ah11 = coef[6], coef[7], coef[8], coef[9]
     bh0, bh1 = coef[10], coef[11]
-    ov, kv, d, ct, cl = coef[12], coef[13], coef[14], coef[15], coef[16]
-    f_break, f_coul, f_visc, dt, inv_fs = coef[17], coef[18], coef[19], coef[20], coef[21]
+    ov, kv, ct = coef[12], coef[13], coef[15]
+    dt, inv_fs = coef[20], coef[21]
     lsb, dac_max, latch = coef[22], coef[23], coef[24] > 0.0
     bias, half_hys, rate_max = coef[25], coef[26], coef[27]
     line_mode = lcoef[0] > 0.0
@@ -252,26 +279,9 @@ def _motor_kernel(
         state[_ST_HR, j] = ah10 * hf + ah11 * hr + bh1 * delayed
         state[_ST_HF, j] = q_motor
         ks = ks_arr[j]
-        q = qs[j]
-        theta = state[_ST_TH, j]
-        w_old = state[_ST_W, j]
-        drive = d * pl - ks * (theta - q)
-        c_ks = ct * ks / d
-        w_slide = (q_motor - cl * pl + c_ks * qds[j]) / (d + c_ks)
-        if w_old != 0.0:
-            slide = (w_slide > 0.0) == (w_old > 0.0) and w_slide != 0.0
-        else:
-            slide = abs(drive) > f_break and (w_slide > 0.0) == (drive > 0.0)
-        if slide:
-            w = w_slide
-            theta += w * dt
-            tau_s = ks * (theta - q)
-            pl = (tau_s + math.copysign(f_coul, w) + f_visc * w) / d
-        else:
-            w = 0.0
-            tau_s = ks * (theta - q)
-            pl += dt / ct * (q_motor - cl * pl)
-        pl = lim if pl > lim else (-lim if pl < -lim else pl)
+        pl, theta, w, tau_s = _motor_step(
+            pl, state[_ST_TH, j], state[_ST_W, j], qs[j], qds[j], q_motor, ks, ct, dt, lim, coef
+        )
         state[_ST_PL, j] = pl
         state[_ST_TH, j] = theta
         state[_ST_W, j] = w
