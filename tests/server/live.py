@@ -160,14 +160,18 @@ class LiveServer:
         return password
 
     def _server(self, *args: str) -> None:
-        subprocess.run(
+        done = subprocess.run(
             [sys.executable, "-m", "server", *args, "--data-dir", str(self.data)],
             cwd=ROOT,
             env=self.env,
-            check=True,
             capture_output=True,
             timeout=120,
         )
+        if done.returncode != 0:  # say why, not only that it failed
+            raise AssertionError(
+                f"`server {' '.join(args[:2])}` exited {done.returncode}: "
+                f"{done.stderr.decode(errors='replace')[-2000:]}"
+            )
 
     # ---- lifetime --------------------------------------------------------------------------
     def start(self, timeout_s: float = 60.0) -> LiveServer:
