@@ -36,6 +36,22 @@ def alarms(page: Page) -> Locator:
     return page.get_by_role("list", name="Active alarms")
 
 
+#: Checks the alarm list every 10 ms in the page. Playwright's own ``expect`` polls after
+#: 0.1, 0.35, 0.85 and 1.85 s, so it measured an alarm shown at 0.36 s as 0.85 s.
+_SHOWN_JS = """([source]) => [...document.querySelectorAll('ul[aria-label="Active alarms"] li')]
+    .some((li) => new RegExp(source).test(li.textContent) && li.getClientRects().length > 0)"""
+
+
+def seconds_until_shown(
+    page: Page, text: str | re.Pattern[str], t0: float, timeout_s: float = 5.0
+) -> float:
+    """Seconds from ``t0`` (``time.monotonic``) until an active alarm matching ``text`` (a
+    plain text or a pattern) is visible, checked every 10 ms in the page itself."""
+    source = text.pattern if isinstance(text, re.Pattern) else re.escape(text)
+    page.wait_for_function(_SHOWN_JS, arg=[source], polling=10, timeout=timeout_s * 1000)
+    return time.monotonic() - t0
+
+
 def wait_live(page: Page) -> None:
     """The stream is up and the station is quiet (no high-priority alarm)."""
     expect(page.get_by_test_id("connection")).to_have_text("live", timeout=15_000)
@@ -74,8 +90,7 @@ def test_banner_is_visible_and_sticky(page: Page, console: Console) -> None:
 def _press_and_time(page: Page, press: Callable[[], None]) -> float:
     t0 = time.monotonic()
     press()
-    expect(alarms(page).get_by_text(ESTOP_TEXT).first).to_be_visible(timeout=5_000)
-    return time.monotonic() - t0
+    return seconds_until_shown(page, ESTOP_TEXT, t0)
 
 
 def test_stop_button_and_shortcut_show_the_estop_in_500_ms(page: Page, console: Console) -> None:
@@ -115,8 +130,8 @@ def test_stopped_controller_shows_not_responding_in_500_ms(page: Page, console: 
     t0 = time.monotonic()
     os.kill(pid, signal.SIGSTOP)
     try:
-        expect(not_responding).to_be_visible(timeout=5_000)
-        dt = time.monotonic() - t0
+        dt = seconds_until_shown(page, "Controller not responding", t0)
+        expect(not_responding).to_be_visible()
     finally:
         os.kill(pid, signal.SIGCONT)
     wait_for(lambda: console.server.status()["alive"], 15.0, "the controller after SIGCONT")
@@ -137,8 +152,8 @@ def test_server_gone_shows_connection_lost_in_1_s_and_clears(page: Page, tmp_pat
         lost = alarms(page).get_by_text("Connection to the console lost")
         t0 = time.monotonic()
         server.kill()
-        expect(lost).to_be_visible(timeout=5_000)
-        dt = time.monotonic() - t0
+        dt = seconds_until_shown(page, "Connection to the console lost", t0)
+        expect(lost).to_be_visible()
         expect(page.get_by_test_id("connection")).to_have_text("LOST")
         server.start()
         server.reset_fault_if_latched()
