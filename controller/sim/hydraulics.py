@@ -54,6 +54,23 @@ _ST_SPOOL, _ST_RATE, _ST_HF, _ST_HR, _ST_PL, _ST_TH, _ST_W, _ST_TAU, _ST_QV, _ST
 
 
 @numba.njit(cache=True, nogil=True)
+def _orifice(opening: float, p_port: float, ps: float, kv: float) -> tuple[float, float]:
+    """The valve's metering flow ``kv * opening * sqrt(drop)`` against the load-side pressure
+    ``p_port``, and its derivative with respect to the supply pressure (for the supply's
+    update); the same arithmetic as :meth:`HydraulicMotors._step_python`'s step 2."""
+    if opening > 0.0:
+        drop = ps - p_port
+    elif opening < 0.0:
+        drop = ps + p_port
+    else:
+        drop = 0.0
+    if drop <= 0.0:
+        return 0.0, 0.0
+    root = math.sqrt(drop)
+    return kv * opening * root, 0.5 * kv * abs(opening) / root
+
+
+@numba.njit(cache=True, nogil=True)
 def _motor_step(
     pl: float,
     theta: float,
@@ -136,19 +153,9 @@ def _line_and_motor(
     tau_s = ks * (theta - q)
     for _ in range(nsub):
         p0 = line[0, j]
-        if opening > 0.0:
-            drop = ps - p0
-        elif opening < 0.0:
-            drop = ps + p0
-        else:
-            drop = 0.0
-        if drop > 0.0:
-            root = math.sqrt(drop)
-            q_valve = kv * opening * root
-            draw += abs(q_valve)
-            conductance += 0.5 * kv * abs(opening) / root
-        else:
-            q_valve = 0.0
+        q_valve, g = _orifice(opening, p0, ps, kv)
+        draw += abs(q_valve)
+        conductance += g
         for i in range(n):
             p_up = line[i, j]
             p_down = line[i + 1, j] if i + 1 < n else pl
@@ -254,19 +261,9 @@ def _motor_kernel(
             conductance += gj
             continue
         pl = state[_ST_PL, j]
-        if opening > 0.0:
-            drop = ps - pl
-        elif opening < 0.0:
-            drop = ps + pl
-        else:
-            drop = 0.0
-        if drop > 0.0:
-            root = math.sqrt(drop)
-            q_valve = kv * opening * root
-            draw += abs(q_valve)
-            conductance += 0.5 * kv * abs(opening) / root
-        else:
-            q_valve = 0.0
+        q_valve, g = _orifice(opening, pl, ps, kv)
+        draw += abs(q_valve)
+        conductance += g
         state[_ST_QV, j] = q_valve
         if dly > 0:
             delayed = delay[di, j]
