@@ -30,7 +30,12 @@ def _pixels(element: Locator, name: str) -> np.ndarray:
 
 
 def _changed_fraction(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.mean(np.any(np.abs(a - b) > 24, axis=2)))
+    """The fraction of the arm's part of the view whose colour changed: the frame's labels (the
+    joint readouts on the left, the status text on top) are left out, since they change when a
+    trial starts whether or not the arm moves."""
+    rows, cols = a.shape[0], a.shape[1]
+    region = (slice(rows // 4, rows), slice(int(cols * 0.42), cols))
+    return float(np.mean(np.any(np.abs(a[region] - b[region]) > 24, axis=2)))
 
 
 def _stats(console: Console) -> list[dict[str, float]]:
@@ -64,14 +69,21 @@ def test_the_3d_view_renders_and_follows_the_arm(page: Page, console: Console) -
         30.0,
         "the trial to run",
     )
-    # The elbow ramps out and back every 1.67 s and rests at the start pose between ramps:
-    # shots 0.45 s apart cannot all fall in the rests (two 1.5 s apart once did).
-    shots = [before]
-    for k in range(5):
-        time.sleep(0.45)
-        shots.append(_pixels(frame_el, "viewer.png" if k == 4 else f"live-during-{k + 1}.png"))
-    moved = max(_changed_fraction(before, shot) for shot in shots[1:])
-    print(f"pixels changed while the arm moves: {moved:.3f}")
+    # The program first moves the arm to its start pose (>= 1 s) and holds it 0.5 s; then the
+    # elbow ramps out 20 deg, holds 0.5 s and comes back every 1.67 s. Shots are taken until one
+    # shows the arm moved, for as long as the trial runs: a fixed schedule of shots once fell
+    # wholly in the lead-in on a loaded machine (all five showed the elbow at 79-80 deg).
+    moved, k = 0.0, 0
+    deadline = time.monotonic() + 20.0
+    while moved <= 0.005 and time.monotonic() < deadline:
+        time.sleep(0.3)
+        k += 1
+        shot = _pixels(frame_el, f"live-during-{k}.png")
+        moved = max(moved, _changed_fraction(before, shot))
+        if srv.api().get(f"/trials/{trial['id']}").json()["status"] not in ("running",):
+            break
+    _pixels(frame_el, "viewer.png")
+    print(f"pixels changed while the arm moves: {moved:.3f} (after {k} shots)")
     assert moved > 0.005, moved  # the arm (a few % of the image) moved
 
     done = wait_for(
