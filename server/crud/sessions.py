@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from sqlalchemy import func, select, tuple_
+from sqlalchemy import delete, func, select, tuple_
 from sqlalchemy.orm import Session
 
 from server.core.errors import ConflictError, InvalidError, NotFoundError
@@ -348,20 +348,22 @@ def delete_session(
     before["fits"] = session.execute(
         select(func.count()).select_from(Fit).where(Fit.session_id == clinical.id)
     ).scalar_one()
-    # Delete children explicitly (SQLite enforces ON DELETE CASCADE only with the pragma, which
-    # is on; this keeps the order obvious on both databases).
-    for cl in session.execute(
-        select(Checklist).where(Checklist.session_id == clinical.id)
-    ).scalars():
-        for st in session.execute(
-            select(ChecklistStep).where(ChecklistStep.checklist_id == cl.id)
-        ).scalars():
-            session.delete(st)
-        session.delete(cl)
-    for model in (Fit, SessionEvent):
-        for row in session.execute(select(model).where(model.session_id == clinical.id)).scalars():
-            session.delete(row)
-    session.flush()
+    # Delete the children explicitly, steps before their checklists: the models have no
+    # relationships for the unit of work to order the deletes by, and a checklist deleted first
+    # would take its steps with it by the foreign key's cascade (so the steps' own DELETE would
+    # match nothing). One statement per table, in the foreign keys' order, on both databases.
+    checklist_ids = select(Checklist.id).where(Checklist.session_id == clinical.id)
+    session.execute(
+        delete(ChecklistStep)
+        .where(ChecklistStep.checklist_id.in_(checklist_ids))
+        .execution_options(synchronize_session="fetch")
+    )
+    for model in (Checklist, Fit, SessionEvent):
+        session.execute(
+            delete(model)
+            .where(model.session_id == clinical.id)
+            .execution_options(synchronize_session="fetch")
+        )
     session.delete(clinical)
     session.flush()
     audit.append(

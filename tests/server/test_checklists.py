@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import pytest
+from sqlalchemy import func, select
 
+from server.db.models import Checklist, ChecklistStep
 from server.domain.checklists import DOFF_TEMPLATE, DON_TEMPLATE
 from tests.server.conftest import FIT, Api
 
@@ -210,3 +213,28 @@ def test_a_note_is_logged_in_the_session_and_audited(api: Api) -> None:
     assert len(rows) == 1 and rows[0]["target_type"] == "session"
     assert rows[0]["target_id"] == s["id"]
     assert rows[0]["after"] == {"event_id": note["id"], "text": text}
+
+
+def test_deleting_a_session_removes_its_checklists_and_steps_in_order(api: Api) -> None:
+    """Steps go before their checklists: the mapped classes have no relationship for the unit of
+    work to order them by, and a checklist deleted first takes its steps with it by the foreign
+    key's cascade, leaving the steps' own DELETE to match nothing (SQLAlchemy warns; the
+    schemathesis run showed it)."""
+    s = api.session()
+    don = _start(api, s["id"], "don")
+    assert _confirm(api, s["id"], don, "low_pressure").status_code == 200
+    _start(api, s["id"], "doff")
+    with api.services.db.reader() as db:
+        n_steps = db.execute(select(func.count()).select_from(ChecklistStep)).scalar_one()
+    assert n_steps == len(DON_TEMPLATE.steps) + len(DOFF_TEMPLATE.steps)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an SAWarning from the flush fails the request
+        r = api.client.delete(
+            f"/api/v1/sessions/{s['id']}?reason=entered twice",
+            headers=api.as_role("clinician"),
+        )
+    assert r.status_code == 204, r.text
+    with api.services.db.reader() as db:
+        assert db.execute(select(func.count()).select_from(ChecklistStep)).scalar_one() == 0
+        assert db.execute(select(func.count()).select_from(Checklist)).scalar_one() == 0
+    assert "session.delete" in api.audit_actions()
