@@ -54,6 +54,7 @@ BAD_INPUT = [
     (["sim", "cycloid", "--max-velocity", "-3"], ["-3", "0 <", "10"]),
     (["sim", "tracking", "--profile", "medium"], ["medium", "slow", "fast"]),
     (["sim", "tracking", "--load", "elephant"], ["elephant", "none", "dummy"]),
+    (["sim", "tracking", "--model-error-seeds", "65"], ["model-error-seeds 65", "64"]),
     (["sim", "cycloid", "--load", "elephant"], ["elephant", "none", "dummy"]),
     (["sim", "nonsense"], ["nonsense", "tracking", "torque-bandwidth", "gravity", "cycloid"]),
 ]

@@ -4,7 +4,8 @@ They register themselves through the entry points ``limpact.commands`` (``pyproj
 the dispatcher, :mod:`controller.cli`, imports this module to run or list one of them, so at
 import time it loads the standard library only (the control stack when a command runs).
 
-    limpact sim tracking --profile slow|fast --load none|dummy [--plot FILE.png] [--json]
+    limpact sim tracking --profile slow|fast --load none|dummy [--model-error-seeds N]
+        [--plot FILE.png] [--json]
     limpact sim torque-bandwidth --amplitude 1 --amplitude 5 ... [--bits 14] [--plot FILE.png]
     limpact sim gravity [--model-error-seeds N] [--plot FILE.png] [--json]
     limpact sim cycloid --joint N --amplitude 1.3 --max-velocity 6.5 [--plot FILE.png] [--json]
@@ -95,6 +96,31 @@ def _print_tracking(r: dict[str, Any]) -> None:
         )
     )
     print(f"stable: {r['stable']}   real-time factor: {r['realtime_factor']:.1f}x")
+    me = r.get("with_model_error")
+    if me:
+        print(
+            f"with the seeded model error ({me['seeds']} seeds: masses sd "
+            f"{100 * me['mass_sd']:g} %, spring stiffness sd {100 * me['stiffness_sd']:g} %; a "
+            "prediction: nothing was chosen on it), median [min - max] over the seeds:"
+        )
+
+        def cell(m: dict[str, float]) -> str:
+            return f"{m['median']:.1f} [{m['min']:.1f} - {m['max']:.1f}]"
+
+        rows = [
+            [
+                j["joint"],
+                cell(j["tracking_error_mrad"]),
+                j["paper_tracking_error_mrad_exp"],
+                cell(j["overshoot_pct"]),
+                cell(j["static_error_mrad"]),
+                cell(j["coupling_error_mrad"]),
+            ]
+            for j in me["joints"]
+        ]
+        heads = ["joint", "track mrad", "paper exp", "overshoot %", "static mrad", "coupling mrad"]
+        print(_table(heads, rows))
+        print(f"stable with every seed: {all(me['stable'])}")
 
 
 def _print_bandwidth(r: dict[str, Any]) -> None:
@@ -197,6 +223,14 @@ def _add_sim_arguments(sim: argparse.ArgumentParser) -> None:
     p = simsub.add_parser("tracking", help="four-cycloid tracking test (Fig. 13, Table V)")
     p.add_argument("--profile", choices=["slow", "fast"], default="slow")
     p.add_argument("--load", choices=["none", "dummy"], default="none")
+    p.add_argument(
+        "--model-error-seeds",
+        type=int,
+        default=4,  # experiments.TRACKING_MODEL_ERROR_SEEDS (not imported at parse time)
+        metavar="N",
+        help="also run with the seeded model error of seeds 0..N-1 (0-64, default 4; 0: none; "
+        "each seed is one more run)",
+    )
     p.add_argument("--plot", metavar="FILE.png", help="reference, measured and error per joint")
     p.add_argument("--json", action="store_true")
 
@@ -293,7 +327,12 @@ def _run_experiment(args: argparse.Namespace, ex: Any) -> int:
     if plot:
         figures.check_png_path(plot)
     if args.experiment == "tracking":
-        r = ex.tracking(args.profile, args.load, keep_traces=bool(plot))
+        r = ex.tracking(
+            args.profile,
+            args.load,
+            keep_traces=bool(plot),
+            model_error_seeds=args.model_error_seeds,
+        )
         draw = figures.tracking_figure
         printer = _print_tracking
     elif args.experiment == "torque-bandwidth":

@@ -38,7 +38,7 @@ from controller.protocols.protocol import MAX_PROTOCOL_VELOCITY_RAD_S
 from controller.protocols.signals import cycloid as cycloid_signal
 from controller.protocols.signals import cycloid_period_for_velocity, prbs
 from controller.sim.design import sim_design
-from controller.sim.runner import PlantVariant, RunLog, build_simulation
+from controller.sim.runner import PlantVariant, RunLog, Simulation, build_simulation
 
 if TYPE_CHECKING:
     # The identification and design tools (python-control, scipy) take seconds to import; only
@@ -53,6 +53,7 @@ __all__ = [
     "PAPER_TABLE_III",
     "PAPER_TABLE_V",
     "TRACKING_AMPLITUDES_RAD",
+    "TRACKING_MODEL_ERROR_SEEDS",
     "TRACKING_PERIODS_S",
     "TRACKING_START_RAD",
     "ExperimentTrippedError",
@@ -127,6 +128,8 @@ def provenance(experiment: str) -> dict[str, Any]:
 MODEL_ERROR_MASS_SD = 0.10
 MODEL_ERROR_STIFFNESS_SD = 0.05
 MODEL_ERROR_SEEDS = 8
+# The tracking test's seeds: each is a whole 20-40 s run, so fewer than the gravity test's.
+TRACKING_MODEL_ERROR_SEEDS = 4
 _MODEL_ERROR_MAX_SEEDS = 64
 
 
@@ -214,22 +217,21 @@ def tracking_reference(profile: str) -> tuple[np.ndarray, np.ndarray, list[tuple
     return ref_q, ref_qd, phases
 
 
-def tracking(
-    profile: str = "slow",
-    load: str = "none",
+def _tracking_run(
+    profile: str,
+    arm: ArmLoad | None,
     *,
-    upper_arm_m: float = 0.30,
-    forearm_m: float = 0.22,
-    seed: int = 0,
-    keep_traces: bool = False,
-    plant: PlantVariant | None = None,
-) -> dict[str, Any]:
-    """The tracking experiment of Section V-B/C with the metrics of Table V.
+    upper_arm_m: float,
+    forearm_m: float,
+    seed: int,
+    plant: PlantVariant | None,
+    model: ModelError | None,
+) -> tuple[list[dict[str, Any]], bool, RunLog, Simulation, int]:
+    """One run of the four-cycloid test: the per-joint metrics of Table V, whether it stayed
+    stable, the run's log, the simulation and the program's length (ticks).
 
-    ``keep_traces``: also return the run's time series under ``"traces"`` (numpy arrays, not
-    JSON: ``t_s`` (n,), ``ref_q_rad`` and ``q_rad`` (n, 4)) for the plot.
-    """
-    arm = _load(load, upper_arm_m, forearm_m)
+    ``model``: the controller's model is off by this draw (its masses and its belief of the
+    spring stiffnesses); None: the controller knows the plant's masses and springs."""
     ref_q, ref_qd, phases = tracking_reference(profile)
     sim = build_simulation(
         upper_arm_m=upper_arm_m,
@@ -237,13 +239,14 @@ def tracking(
         load=arm,
         q0_rad=TRACKING_START_RAD,
         seed=seed,
+        controller_mass_scale=None if model is None else model.mass_scale,
         **_plant_kwargs(plant),
     )
+    if model is not None:  # the stiffness the controller believes, over the truth
+        sim.controller.spring_stiffness *= np.asarray(model.stiffness_scale)
     log = sim.run_program(ref_q, ref_qd)
     err = log.ref_q_rad - log.q_rad
     bounds = [p[1] for p in phases] + [ref_q.shape[0]]
-    column = "tracking_error_mrad_exp_dummy" if load == "dummy" else "tracking_error_mrad_exp"
-    paper = PAPER_TABLE_V[profile]
     joints = []
     for k, (j, start, ramp_end) in enumerate(phases):
         end = bounds[k + 1]
@@ -272,8 +275,6 @@ def tracking(
                 "settling_time_ms": settling,
                 "coupling_error_mrad": 1000.0 * coupling,
                 "coupling_from_joint": coupling_from,
-                "paper_tracking_error_mrad_sim": paper["tracking_error_mrad_sim"][j],
-                "paper_tracking_error_mrad_exp": paper[column][j],
             }
         )
     stable = bool(
@@ -282,6 +283,61 @@ def tracking(
         and np.all(np.isfinite(log.q_rad))
         and np.max(np.abs(err)) < 0.5
     )
+    return joints, stable, log, sim, ref_q.shape[0]
+
+
+# The metrics whose spread over the model-error seeds the tracking experiment reports.
+_TRACKING_SPREAD_KEYS = (
+    "tracking_error_mrad",
+    "overshoot_pct",
+    "static_error_mrad",
+    "coupling_error_mrad",
+)
+
+
+def tracking(
+    profile: str = "slow",
+    load: str = "none",
+    *,
+    upper_arm_m: float = 0.30,
+    forearm_m: float = 0.22,
+    seed: int = 0,
+    keep_traces: bool = False,
+    plant: PlantVariant | None = None,
+    model_error_seeds: int = TRACKING_MODEL_ERROR_SEEDS,
+) -> dict[str, Any]:
+    """The tracking experiment of Section V-B/C with the metrics of Table V.
+
+    ``keep_traces``: also return the run's time series under ``"traces"`` (numpy arrays, not
+    JSON: ``t_s`` (n,), ``ref_q_rad`` and ``q_rad`` (n, 4)) for the plot.
+
+    ``model_error_seeds`` (0-64): the test is also run with the seeded model error of each
+    seed 0..N-1 (:func:`model_error`: the controller's masses and spring stiffnesses, the same
+    draws as the gravity test's), and ``"with_model_error"`` gives each joint's metrics over
+    the seeds (min, median, max, and per seed). That part is a prediction: nothing was chosen
+    on it. The nominal run (the controller knows the plant) keeps the keys it always had.
+    """
+    n_seeds = check_int_range("model-error-seeds", model_error_seeds, 0, _MODEL_ERROR_MAX_SEEDS)
+    arm = _load(load, upper_arm_m, forearm_m)
+
+    def run(model: ModelError | None) -> tuple[list[dict[str, Any]], bool, RunLog, Simulation, int]:
+        return _tracking_run(
+            profile,
+            arm,
+            upper_arm_m=upper_arm_m,
+            forearm_m=forearm_m,
+            seed=seed,
+            plant=plant,
+            model=model,
+        )
+
+    joints, stable, log, sim, n_program = run(None)
+    column = "tracking_error_mrad_exp_dummy" if load == "dummy" else "tracking_error_mrad_exp"
+    paper = PAPER_TABLE_V[profile]
+    for row in joints:
+        j = row["joint"] - 1
+        row["paper_tracking_error_mrad_sim"] = paper["tracking_error_mrad_sim"][j]
+        row["paper_tracking_error_mrad_exp"] = paper[column][j]
     result: dict[str, Any] = {
         "profile": profile,
         "load": load,
@@ -294,8 +350,33 @@ def tracking(
         "realtime_factor": log.realtime_factor,
         **provenance("tracking"),
     }
+    if n_seeds:
+        errors = [model_error(k) for k in range(n_seeds)]
+        runs = [run(e) for e in errors]
+        per_joint = []
+        for j in range(N_JOINTS):
+            spread: dict[str, Any] = {"joint": j + 1}
+            for key in _TRACKING_SPREAD_KEYS:
+                values = np.array([r[0][j][key] for r in runs])
+                spread[key] = {
+                    "min": float(values.min()),
+                    "median": float(np.median(values)),
+                    "max": float(values.max()),
+                    "per_seed": values.round(3).tolist(),
+                }
+            spread["paper_tracking_error_mrad_exp"] = paper[column][j]
+            per_joint.append(spread)
+        result["with_model_error"] = {
+            "seeds": n_seeds,
+            "mass_sd": MODEL_ERROR_MASS_SD,
+            "stiffness_sd": MODEL_ERROR_STIFFNESS_SD,
+            "joints": per_joint,
+            "stable": [bool(r[1]) for r in runs],
+            "errors": [e.as_dict() for e in errors],
+            "predicted": True,
+        }
     if keep_traces:
-        result["traces"] = _traces(log, ref_q.shape[0])
+        result["traces"] = _traces(log, n_program)
     return result
 
 

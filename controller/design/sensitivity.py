@@ -246,7 +246,7 @@ def _finite(v: float | None) -> float | None:
 
 
 def _measure_tracking(plant: PlantVariant, seed: int) -> dict[str, float | None]:
-    r = ex.tracking("slow", plant=plant, seed=seed)
+    r = ex.tracking("slow", plant=plant, seed=seed, model_error_seeds=0)
     if not r["stable"]:
         return {}
     out: dict[str, float | None] = {

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from controller.cli import Parser
+from controller.cli.commands import _add_sim_arguments
 from controller.control.model import CONTROLLER_MASS_ERROR, GRAVITY_TEST_POSES_RAD, ExoModel
 from controller.design import experiments as ex
 from controller.device import N_JOINTS
@@ -43,7 +45,7 @@ def _strict_json(result: dict[str, Any]) -> Any:
 
 @functools.cache
 def _tracking(profile: str, load: str) -> dict[str, Any]:
-    return ex.tracking(profile, load)
+    return ex.tracking(profile, load, model_error_seeds=0)
 
 
 @pytest.mark.slow
@@ -217,6 +219,39 @@ def test_gravity_model_error_seeds_are_0_to_64_and_0_leaves_the_part_out() -> No
         ex.gravity(model_error_seeds=65)
     r = ex.gravity(model_error_seeds=0)
     assert "with_model_error" not in r and {"without", "with"} <= set(r)
+
+
+@pytest.mark.slow
+def test_tracking_reports_its_spread_over_the_model_error_seeds() -> None:
+    r = _strict_json(ex.tracking("slow", model_error_seeds=2))
+    me = r["with_model_error"]
+    assert me["seeds"] == 2 and me["predicted"] is True and me["stable"] == [True, True]
+    assert [e["seed"] for e in me["errors"]] == [0, 1]
+    assert [j["joint"] for j in me["joints"]] == [1, 2, 3, 4]
+    nominal = {j["joint"]: j for j in r["joints"]}
+    changed = 0
+    for j in me["joints"]:
+        for key in ("tracking_error_mrad", "overshoot_pct", "static_error_mrad"):
+            m = j[key]
+            assert m["min"] <= m["median"] <= m["max"] and len(m["per_seed"]) == 2
+            assert min(m["per_seed"]) == pytest.approx(m["min"], abs=1e-3)
+        # a controller whose masses and springs are off leaves other errors than one that knows
+        # the plant; still of the same order (nothing trips, nothing runs away)
+        static = j["static_error_mrad"]["per_seed"]
+        changed += any(abs(v - nominal[j["joint"]]["static_error_mrad"]) > 0.05 for v in static)
+        assert j["tracking_error_mrad"]["max"] < 3 * nominal[j["joint"]]["tracking_error_mrad"]
+    assert changed >= 2, me["joints"]
+    # the nominal run is the one the table always had: the same as without the seeds
+    assert r["joints"] == _tracking("slow", "none")["joints"]
+
+
+def test_tracking_model_error_seeds_are_0_to_64_and_the_cli_default_is_the_functions() -> None:
+    with pytest.raises(ValueError, match="model-error-seeds 65"):
+        ex.tracking(model_error_seeds=65)
+    parser = Parser(prog="limpact")
+    _add_sim_arguments(parser)
+    args = parser.parse_args(["tracking"])
+    assert args.model_error_seeds == ex.TRACKING_MODEL_ERROR_SEEDS > 0
 
 
 def test_gravity_wrist_force_with_compensation(gravity: dict[str, Any]) -> None:

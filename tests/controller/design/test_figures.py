@@ -178,7 +178,7 @@ def test_a_figure_without_traces_is_refused_in_words() -> None:
     [
         ["sim", "cycloid", "--joint", "4", "--amplitude", "0.5", "--max-velocity", "2"],
         ["sim", "gravity", "--model-error-seeds", "2"],
-        ["sim", "tracking", "--profile", "fast"],
+        ["sim", "tracking", "--profile", "fast", "--model-error-seeds", "1"],
     ],
     ids=["cycloid", "gravity", "tracking"],
 )

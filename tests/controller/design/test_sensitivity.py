@@ -85,8 +85,10 @@ def test_the_nominal_variant_runs_exactly_the_default_experiment() -> None:
 
 
 def test_doubled_link_coulomb_friction_raises_the_static_error() -> None:
-    nominal = ex.tracking("slow")
-    doubled = ex.tracking("slow", plant=sens.perturbed_plant("link_coulomb", 2.0))
+    nominal = ex.tracking("slow", model_error_seeds=0)
+    doubled = ex.tracking(
+        "slow", plant=sens.perturbed_plant("link_coulomb", 2.0), model_error_seeds=0
+    )
     assert nominal["stable"] and doubled["stable"]
     static0 = [j["static_error_mrad"] for j in nominal["joints"]]
     static2 = [j["static_error_mrad"] for j in doubled["joints"]]
