@@ -2,20 +2,23 @@
 
 Three global parameters of the simulated motors are not in the paper: the vane motor's
 friction (breakaway and Coulomb together), the valve's flow at full stroke, and the oil's
-compliance in hoses and chambers. This module fits them, as factors on the shipped values, to
-the ten bandwidths of Table III (-3 dB and -90 deg at 1, 5, 10, 15 and 20 N m). The objective is
-the mean squared natural-log ratio of simulated to published bandwidth; a bandwidth that is not
-found counts as a factor of 10 off. Each evaluation runs the torque-bandwidth experiment
-(:func:`controller.design.experiments.torque_bandwidth`) on the perturbed plant, under the
-shipped torque-loop design, with a 13-bit PRBS averaged over 2 periods (the sensitivity
-report's, :mod:`controller.design.sensitivity`). The search is Nelder-Mead over the factors'
+compliance in hoses and chambers. This module fits them, as factors on the hand-chosen prior
+values (:data:`PRIOR`), to the ten bandwidths of Table III (-3 dB and -90 deg at 1, 5, 10, 15
+and 20 N m). The objective is the mean squared natural-log ratio of simulated to published
+bandwidth; a bandwidth that is not found counts as a factor of 10 off. Each evaluation does
+what the lab does with a motor: it identifies the candidate plant and designs the torque loop
+on it (:func:`controller.design.bench.default_design`), then runs the torque-bandwidth
+experiment (:func:`controller.design.experiments.torque_bandwidth`) under that design, with a
+13-bit PRBS averaged over 2 periods (the sensitivity report's,
+:mod:`controller.design.sensitivity`). The search is Nelder-Mead over the factors'
 logarithms, each bounded to x0.25 .. x4.
 
 ``python -m controller.design.calibrate --write controller/sim/calibration_table_iii.json``
-runs the fit (about 60-100 evaluations, a few minutes) and stores the result as data: the
-factors, the fitted values, the objective at the fit and at the shipped values, and the
-bandwidths at both. The shipped defaults of :class:`~controller.sim.hydraulics.HydraulicParams`
-are not changed by it: docs/plant.md compares the two.
+runs the fit (about 60-100 evaluations, several minutes) and stores the result as data: the
+factors, the fitted values, the objective at the fit and at the prior, and the bandwidths at
+both. The shipped defaults of :class:`~controller.sim.hydraulics.HydraulicParams` are the
+fitted values (a test holds them to the stored file), so the other experiments (Table V, the
+gravity, cycloid and endpoint tests) are predictions of the calibrated plant.
 """
 
 from __future__ import annotations
@@ -44,7 +47,15 @@ __all__ = [
     "params_for",
 ]
 
-CALIBRATION_FORMAT = "limpact-table-iii-calibration/1"
+CALIBRATION_FORMAT = "limpact-table-iii-calibration/2"
+#: The hand-chosen values the fit starts from and scales (chosen while looking at Table III,
+#: before the fit; the shipped HydraulicParams defaults are the fit's values).
+PRIOR: dict[str, float] = {
+    "breakaway_friction_nm": 1.0,
+    "coulomb_friction_nm": 0.8,
+    "valve_max_flow_m3_s": 5.5e-4,
+    "chamber_compliance_m3_per_pa": 1.5e-13,
+}
 #: The fitted parameters: name, what it is, and the HydraulicParams fields it scales.
 FITTED: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     (
@@ -65,23 +76,26 @@ _BOUND = math.log(4.0)
 
 
 def params_for(factors: dict[str, float]) -> HydraulicParams:
-    """The shipped hydraulics with each fitted parameter scaled by its factor."""
-    p = HydraulicParams()
+    """The hydraulics with each fitted parameter its :data:`PRIOR` value times its factor (the
+    other fields the shipped defaults)."""
     changes: dict[str, Any] = {}
     for name, _what, fields in FITTED:
         f = float(factors.get(name, 1.0))
         if not (math.isfinite(f) and f > 0.0):
             raise ValueError(f"factor {name} {factors.get(name)!r}: allowed is a number above 0")
         for field in fields:
-            changes[field] = getattr(p, field) * f
-    return dataclasses.replace(p, **changes)
+            changes[field] = PRIOR[field] * f
+    return dataclasses.replace(HydraulicParams(), **changes)
 
 
 def bandwidths_for(factors: dict[str, float]) -> list[tuple[float | None, float | None]]:
-    """The (-3 dB, -90 deg) bandwidths in Hz at each Table III amplitude for these factors."""
-    result, _frfs = ex.torque_bandwidth(
-        _AMPLITUDES_NM, nbits=13, repetitions=2, plant=PlantVariant(params=params_for(factors))
-    )
+    """The (-3 dB, -90 deg) bandwidths in Hz at each Table III amplitude for these factors,
+    each plant under the torque-loop design identified on it."""
+    from controller.design.bench import default_design
+
+    params = params_for(factors)
+    plant = PlantVariant(params=params, design=default_design(params))
+    result, _frfs = ex.torque_bandwidth(_AMPLITUDES_NM, nbits=13, repetitions=2, plant=plant)
     return [(a["bandwidth_3db_hz"], a["bandwidth_90deg_hz"]) for a in result["amplitudes"]]
 
 
@@ -120,8 +134,8 @@ def fit_table_iii(
         return seen[key][0]
 
     x0 = np.zeros(len(names))
-    shipped = evaluate(x0)
-    shipped_bws = seen[tuple(0.0 for _ in names)][1]
+    prior = evaluate(x0)
+    prior_bws = seen[tuple(0.0 for _ in names)][1]
     res = minimize(
         evaluate,
         x0,
@@ -130,7 +144,7 @@ def fit_table_iii(
             "maxfev": max_evaluations,
             "xatol": 0.01,
             "fatol": 1e-4,
-            # steps of x1.35 from the shipped values (the default simplex starts too small
+            # steps of x1.35 from the prior values (the default simplex starts too small
             # around zero logs to leave them)
             "initial_simplex": np.vstack([x0, x0 + 0.3 * np.eye(len(names))]),
         },
@@ -144,7 +158,9 @@ def fit_table_iii(
         "format": CALIBRATION_FORMAT,
         "fitted_on": "Table III: -3 dB and -90 deg bandwidths at 1, 5, 10, 15, 20 N m",
         "prbs": {"bits": 13, "periods_averaged": 2},
-        "method": "scipy.optimize.minimize Nelder-Mead on log factors, bounded x0.25..x4",
+        "method": "scipy.optimize.minimize Nelder-Mead on log factors, bounded x0.25..x4; "
+        "each candidate plant under the torque-loop design identified on it",
+        "prior": dict(PRIOR),
         "evaluations": len(seen),
         "converged": bool(res.success),
         "factors": factors,
@@ -152,12 +168,12 @@ def fit_table_iii(
             field: getattr(fitted, field) for _name, _what, fields in FITTED for field in fields
         },
         "objective": best,
-        "objective_shipped": shipped,
+        "objective_prior": prior,
         "rms_log_error": math.sqrt(best),
-        "rms_log_error_shipped": math.sqrt(shipped),
+        "rms_log_error_prior": math.sqrt(prior),
         "amplitudes_nm": list(_AMPLITUDES_NM),
         "bandwidths_hz": seen[best_key][1],
-        "bandwidths_shipped_hz": shipped_bws,
+        "bandwidths_prior_hz": prior_bws,
         "paper_hz": [list(ex.PAPER_TABLE_III[a]) for a in _AMPLITUDES_NM],
     }
 
@@ -183,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"wrote {out}: factors "
         + ", ".join(f"{k} x{v:.3f}" for k, v in doc["factors"].items())
-        + f"; rms log error {doc['rms_log_error']:.3f} (shipped {doc['rms_log_error_shipped']:.3f})"
+        + f"; rms log error {doc['rms_log_error']:.3f} (prior {doc['rms_log_error_prior']:.3f})"
     )
     return 0
 

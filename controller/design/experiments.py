@@ -108,8 +108,8 @@ SETTLING_BAND_RAD = 0.002
 #: result is not a prediction (``"predicted": false``), elsewhere it is.
 CALIBRATED_ON: dict[str, str] = {
     "tracking": "the link friction was chosen to give Table V's static errors",
-    "torque-bandwidth": "the motor friction and the valve's flow and full stroke were chosen "
-    "on Table III",
+    "torque-bandwidth": "the motor friction, the valve's flow at full stroke and the oil's "
+    "compliance were fitted on Table III (controller/design/calibrate.py)",
     "gravity": "the controller's mass error (+10 % proximal, -10 % forearm) was chosen to give "
     "the paper's mean with compensation",
 }
@@ -404,9 +404,9 @@ def torque_bandwidth(
     into the H1 estimate and coherence; the -3 dB and -90 deg bandwidths (Section V-A) are read
     from the response smoothed over 5 lines.
 
-    With ``plant``, its hydraulics run under the shipped (nominal) design, and the torque is
-    measured as the controller would: the spring deflection times the nominal stiffness. (The
-    link-side fields of ``plant`` do not matter here: the motor's output is locked.)
+    With ``plant``, its hydraulics run under its ``design`` (default: the shipped one), and the
+    torque is measured as the controller would: the spring deflection times the nominal
+    stiffness. (The link-side fields of ``plant`` do not matter here: the output is locked.)
     """
     if not amplitudes_nm:
         raise ValueError("give at least one amplitude")
@@ -420,7 +420,7 @@ def torque_bandwidth(
     # The identified design is data (controller/sim/torque_loop_design.json, the one
     # bench.default_design() identifies: tests/controller/test_process.py checks they agree);
     # nothing is re-identified per command.
-    design = sim_design()
+    design = sim_design() if plant is None or plant.design is None else plant.design
     params = None if plant is None else plant.params
     believed = None if plant is None else device.SPRING_STIFFNESS_NM_PER_RAD
     n = 2**nbits - 1

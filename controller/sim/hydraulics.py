@@ -307,8 +307,11 @@ class HydraulicParams:
     # least that leaves the quoted 300 Hz intact at +/-40 % of stroke, the amplitude at which
     # valve makers commonly state the frequency response: 2 pi x 300 Hz x 0.4 = 754/s.
     valve_max_spool_rate_per_s: float = 800.0
-    # Flow at full stroke with the whole supply pressure across the valve (m^3/s).
-    valve_max_flow_m3_s: float = 5.5e-4
+    # Flow at full stroke with the whole supply pressure across the valve (m^3/s). This, the
+    # chamber compliance and the motor friction below are not in the paper: they are fitted on
+    # Table III (controller/design/calibrate.py, stored in calibration_table_iii.json beside
+    # this module), from hand-chosen priors of 5.5e-4 m^3/s, 1.5e-13 m^3/Pa and 1.0 / 0.8 N m.
+    valve_max_flow_m3_s: float = 6.010e-4
     hose_delay_s: float = 0.001
     hose_bandwidth_hz: float = 250.0
     hose_damping: float = 0.5
@@ -333,11 +336,11 @@ class HydraulicParams:
     # The motor's own chambers: about 10 ml a side of oil at 1.4 GPa, V / (4 beta).
     motor_chamber_compliance_m3_per_pa: float = 2.0e-5 / (4.0 * 1.4e9)
     # Oil volume on both sides (hose + chamber) over four times the effective bulk modulus.
-    chamber_compliance_m3_per_pa: float = 1.5e-13
+    chamber_compliance_m3_per_pa: float = 1.463e-13
     leakage_m3_s_per_pa: float = 2.0e-13
     displacement_m3_per_rad: float = device.MOTOR_DISPLACEMENT_M3_PER_RAD
-    breakaway_friction_nm: float = 1.0
-    coulomb_friction_nm: float = 0.8
+    breakaway_friction_nm: float = 1.081
+    coulomb_friction_nm: float = 0.8644
     viscous_friction_nm_s_per_rad: float = 0.02
     spring_stiffness_nm_per_rad: tuple[float, ...] = field(
         default_factory=lambda: tuple(float(k) for k in device.SPRING_STIFFNESS_NM_PER_RAD)

@@ -219,20 +219,24 @@ class PlantVariant:
     the shipped one (:func:`~controller.sim.design.sim_design`, identified on the nominal
     plant) and the controller keeps its nominal spring stiffness and masses.
 
-    ``params``: the hydraulics (None: :class:`HydraulicParams` defaults);
+    ``params``: the hydraulics (None: :class:`HydraulicParams` defaults); ``design``: the
+    torque-loop design the controller runs (None: the shipped one; the Table III calibration
+    gives each candidate plant the design identified on it, as the lab would);
     ``joint_coulomb_nm`` / ``joint_damping_nm_s_per_rad``: the link-side friction per joint
     (None: the simulator's constants); ``pressure_max_pa``: the safety layer's pressure trip
     limit, for a supply raised above the device's limit (None: the device's limit).
     """
 
     params: HydraulicParams | None = None
+    design: SmithPredictorDesign | None = None
     joint_coulomb_nm: tuple[float, ...] | None = None
     joint_damping_nm_s_per_rad: tuple[float, ...] | None = None
     pressure_max_pa: float | None = None
 
     def simulation_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :func:`build_simulation` that make this plant."""
-        kwargs: dict[str, Any] = {"params": self.params, "design": sim_design()}
+        design = sim_design() if self.design is None else self.design
+        kwargs: dict[str, Any] = {"params": self.params, "design": design}
         if self.joint_coulomb_nm is not None:
             kwargs["joint_coulomb_nm"] = np.asarray(self.joint_coulomb_nm, dtype=float)
         if self.joint_damping_nm_s_per_rad is not None:
