@@ -218,8 +218,8 @@ def test_the_prbs_frequency_response_shows_a_torque_loop_that_tracks(recorded: R
     band = f <= bw
     assert np.all(coh[band] > 0.8), coh[band]
     # On the free simulated arm (not the paper's locked motor) the arm's motion takes a few dB
-    # off the delivered torque between 1 and 10 Hz (-2.1 dB at 1 Hz, at a coherence of 1: the
-    # loop's real response, not noise), with one dip, -14.8 dB at 6.8 Hz: the exoskeleton's
+    # off the delivered torque between 1 and 10 Hz (at a coherence of 1: the loop's real
+    # response, not noise), with one dip, -15.2 dB at 6.8 Hz: the exoskeleton's
     # forearm on its series spring (9.7 Hz alone) against a loop whose command reaches the
     # valve one tick late (the DAQ's output latch; -6 dB without it). On average it tracks.
     assert abs(frf["low_frequency_gain_db"]) < 4.0
@@ -230,6 +230,11 @@ def test_the_prbs_frequency_response_shows_a_torque_loop_that_tracks(recorded: R
     assert 4.0 < f[low][dip] < 10.0 and g[dip] > -18.0, (f[low][dip], g)
     assert np.all(np.abs(np.delete(g, dip)) < 7.0), g
     assert frf["bandwidth_90deg_hz"] is not None
+    print(
+        f"free-arm elbow PRBS: -3 dB {bw:.1f} Hz, -90 deg {frf['bandwidth_90deg_hz']:.1f} Hz, "
+        f"gain {frf['low_frequency_gain_db']:.1f} dB at the lowest line, dip {g[dip]:.1f} dB at "
+        f"{f[low][dip]:.1f} Hz, coherence >= {coh[band].min():.2f} up to the -3 dB bandwidth"
+    )
     # the second request is answered from the cache
     again = recorded.get(f"/trials/{recorded.prbs['id']}/analysis").json()
     assert again["cached"] and again["frequency_responses"] == a["frequency_responses"]
