@@ -108,8 +108,17 @@ def test_a_controller_that_dies_while_off_is_restarted_a_few_times(
     _wait(lambda: sup.status().auto_restart_blocked is not None, timeout_s=15.0)
     st = sup.status()
     assert st.restarts == 2 and st.exit_code == 3 and "3 times" in st.auto_restart_blocked
-    kinds = [k for k, _ in events]
-    assert kinds.count("controller.died") == 3 and kinds.count("controller.restart") == 2
+
+    def kinds() -> list[str]:
+        return [k for k, _ in events]
+
+    # The status is set under the supervisor's lock and the event is emitted just after it, on
+    # the supervisor's thread: the third death's event may lag the status it reports (a CI run
+    # read the events in between). Then no further restart may follow.
+    _wait(lambda: kinds().count("controller.died") >= 3, timeout_s=5.0)
+    time.sleep(1.5)  # longer than the supervisor's pause before an automatic restart
+    assert kinds().count("controller.died") == 3 and kinds().count("controller.restart") == 2
+    assert sup.status().restarts == 2
 
 
 def test_stop_sends_sigterm_then_sigkill(station: str, make: Any) -> None:
